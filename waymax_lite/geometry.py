@@ -1,0 +1,116 @@
+"""Pure 2-D geometry: angles, frames, rotated boxes and their overlap test.
+
+All functions broadcast over leading dims and are jit/vmap/grad friendly.
+Boxes are 5-DoF `(x, y, length, width, yaw)` in the last axis.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def wrap_angle(angle: jax.Array) -> jax.Array:
+    """Wraps angles to [-pi, pi)."""
+    return (angle + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def rotation_matrix(yaw: jax.Array) -> jax.Array:
+    """`(..., 2, 2)` CCW rotation by `yaw`."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+
+
+def rotate(points: jax.Array, yaw: jax.Array) -> jax.Array:
+    """Rotates `(..., 2)` vectors CCW by `yaw` (broadcast against `points[..., 0]`)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    x, y = points[..., 0], points[..., 1]
+    return jnp.stack([c * x - s * y, s * x + c * y], axis=-1)
+
+
+def to_frame(points: jax.Array, origin: jax.Array, yaw: jax.Array) -> jax.Array:
+    """Global `(..., 2)` points into the frame at `origin (..., 2)` heading `yaw`."""
+    return rotate(points - origin, -yaw)
+
+
+def from_frame(points: jax.Array, origin: jax.Array, yaw: jax.Array) -> jax.Array:
+    """Inverse of `to_frame`."""
+    return rotate(points, yaw) + origin
+
+
+def cross2(a: jax.Array, b: jax.Array) -> jax.Array:
+    """2-D cross product `a_x b_y - a_y b_x` over the last axis."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def box_corners(box: jax.Array) -> jax.Array:
+    """Corners of 5-DoF boxes `(..., 5)` -> `(..., 4, 2)`.
+
+    Order: front-right, front-left, rear-left, rear-right (counter-clockwise).
+    """
+    x, y, length, width, yaw = (box[..., i] for i in range(5))
+    half_l, half_w = length / 2, width / 2
+    local = jnp.stack(
+        [
+            jnp.stack([half_l, -half_w], -1),
+            jnp.stack([half_l, half_w], -1),
+            jnp.stack([-half_l, half_w], -1),
+            jnp.stack([-half_l, -half_w], -1),
+        ],
+        axis=-2,
+    )  # (..., 4, 2)
+    center = jnp.stack([x, y], -1)[..., None, :]
+    return rotate(local, yaw[..., None]) + center
+
+
+def _box_axes(yaw: jax.Array) -> jax.Array:
+    """The two unit axes of boxes with heading `yaw (...)` -> `(..., 2, 2)`."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([jnp.stack([c, s], -1), jnp.stack([-s, c], -1)], -2)
+
+
+def has_overlap(box_a: jax.Array, box_b: jax.Array) -> jax.Array:
+    """Strict separating-axis overlap test of rotated boxes.
+
+    Projects the 8 corners onto the 2 axes of each box; the boxes overlap iff the
+    projections overlap with positive length on all 4 axes (touching is not overlap).
+
+    Args:
+      box_a: `(..., 5)` boxes (x, y, length, width, yaw).
+      box_b: `(..., 5)` boxes, broadcast against `box_a`.
+
+    Returns:
+      `(...)` bool.
+    """
+    corners_a = box_corners(box_a)  # (..., 4, 2)
+    corners_b = box_corners(box_b)
+    axes_a = _box_axes(box_a[..., 4])
+    axes_b = _box_axes(box_b[..., 4])
+    axes_a, axes_b = jnp.broadcast_arrays(axes_a, axes_b)
+    axes = jnp.concatenate([axes_a, axes_b], axis=-2)  # (..., 4, 2)
+    # (..., 4 axes, 4 corners)
+    proj_a = jnp.einsum("...kd,...cd->...kc", axes, corners_a)
+    proj_b = jnp.einsum("...kd,...cd->...kc", axes, corners_b)
+    overlap = jnp.minimum(proj_a.max(-1), proj_b.max(-1)) - jnp.maximum(
+        proj_a.min(-1), proj_b.min(-1)
+    )
+    return jnp.all(overlap > 0, axis=-1)
+
+
+def pairwise_overlap(boxes: jax.Array, valid: jax.Array) -> jax.Array:
+    """All-pairs overlap of `(..., N, 5)` boxes -> `(..., N, N)` bool, diagonal False.
+
+    Pairs where either box is invalid (`valid (..., N)`) are False.
+    """
+    n = boxes.shape[-2]
+    result = has_overlap(boxes[..., :, None, :], boxes[..., None, :, :])
+    pair_valid = valid[..., :, None] & valid[..., None, :]
+    return result & pair_valid & ~jnp.eye(n, dtype=bool)
+
+
+def polyline_arc_length(xy: jax.Array, valid: jax.Array | None = None) -> jax.Array:
+    """Cumulative arc length of `(..., Q, 2)` polylines, starting at 0."""
+    seg = jnp.linalg.norm(jnp.diff(xy, axis=-2), axis=-1)
+    if valid is not None:
+        seg = jnp.where(valid[..., 1:] & valid[..., :-1], seg, 0.0)
+    return jnp.concatenate([jnp.zeros_like(seg[..., :1]), jnp.cumsum(seg, -1)], -1)
