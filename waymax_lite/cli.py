@@ -1,0 +1,178 @@
+"""`waymax-lite` command line: evaluate built-in SDC policies, render scenarios.
+
+  waymax-lite eval --data synthetic-val --num 100 --policies log,stationary \
+      --agents idm --out results.json
+  waymax-lite eval --data '/data/womd/validation_tfexample.tfrecord-*' --agents log
+  waymax-lite render --data synthetic-val --index 3 --out scene.png
+  waymax-lite render --data FILE --index 0 --rollout constant_velocity --out ep.gif
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import pathlib
+import sys
+import time
+from collections.abc import Iterator
+
+import jax
+import numpy as np
+
+from waymax_lite import datatypes
+
+SYNTHETIC_PREFIX = "synthetic"
+
+
+def iter_scenarios(
+    data: str, num: int | None, max_objects: int | None = None
+) -> Iterator[datatypes.SimulatorState]:
+    """Unbatched states from a synthetic split name or WOMD files (path or glob)."""
+    if data.startswith(SYNTHETIC_PREFIX):
+        from waymax_lite import synthetic
+
+        split = "synthetic-val" if data == SYNTHETIC_PREFIX else data
+        cfg = synthetic.SyntheticConfig()
+        size = synthetic.split_size(split)
+        count = size if num is None else num if size is None else min(num, size)
+        if count is None:
+            raise ValueError(f"split {split!r} is unbounded: pass --num")
+        for k in range(count):
+            yield synthetic.generate_scenario(split, k, cfg)[0]
+        return
+    from waymax_lite import config as _config
+    from waymax_lite import io
+
+    cfg = _config.DatasetConfig()
+    if max_objects is not None:
+        cfg = _config.DatasetConfig(max_num_objects=max_objects)
+    yield from itertools.islice(io.load_womd(data, cfg), num)
+
+
+def _count(data: str, num: int | None) -> int | None:
+    if data.startswith(SYNTHETIC_PREFIX):
+        from waymax_lite import synthetic
+
+        split = "synthetic-val" if data == SYNTHETIC_PREFIX else data
+        size = synthetic.split_size(split)
+        return num if size is None else size if num is None else min(num, size)
+    return num
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from waymax_lite import evaluation, rollout, runner
+
+    policies = [p.strip() for p in args.policies.split(",") if p.strip()]
+    for p in policies:
+        if p not in runner.BUILTIN_POLICIES:
+            print(f"error: unknown policy {p!r}; choose from {runner.BUILTIN_POLICIES}")
+            return 2
+    modes = ["idm", "log"] if args.agents == "both" else [args.agents]
+    rows, payload = {}, {"data": args.data, "num": args.num, "runs": []}
+    for mode in modes:
+        cfg = rollout.RolloutConfig(agents=mode)
+        for policy in policies:
+            result = runner.evaluate_policy(
+                iter_scenarios(args.data, args.num),
+                runner.builtin_sdc_actor(policy),
+                cfg,
+                batch_size=args.batch_size,
+                progress=not args.quiet,
+                total=_count(args.data, args.num),
+                description=f"{policy}/{mode}",
+            )
+            name = f"{policy} ({'reactive' if mode == 'idm' else 'non-reactive'})"
+            rows[name] = result.summary
+            payload["runs"].append(
+                {
+                    "policy": policy,
+                    "agents": mode,
+                    "summary": evaluation.to_json(result.summary),
+                    "num_scenarios": len(result.scenario_ids),
+                    "seconds": round(result.seconds, 3),
+                    "scenario_steps_per_s": round(
+                        result.scenario_steps / max(result.seconds, 1e-9), 1
+                    ),
+                    "scenario_ids": result.scenario_ids,
+                }
+            )
+    table = evaluation.results_table(rows)
+    print(table)
+    if args.out:
+        out = pathlib.Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(payload, indent=2))
+        out.with_suffix(".md").write_text(table + "\n")
+        print(f"wrote {out} and {out.with_suffix('.md')}")
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from waymax_lite import viz
+
+    states = list(itertools.islice(iter_scenarios(args.data, args.index + 1), None))
+    if len(states) <= args.index:
+        print(f"error: {args.data} has only {len(states)} scenarios")
+        return 2
+    state = states[args.index]
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if args.rollout:
+        from waymax_lite import rollout, runner
+
+        cfg = rollout.RolloutConfig(agents=args.agents)
+        actor = runner.builtin_sdc_actor(args.rollout)
+        result = jax.jit(lambda s: rollout.rollout(s, actor, cfg))(state)
+        final = jax.tree.map(np.asarray, result.final_state)
+        start = time.perf_counter()
+        frames = viz.render_rollout(final, t_start=datatypes.CURRENT_INDEX)
+        viz.save_gif(frames, out)
+        print(
+            f"wrote {out} ({len(frames)} frames, {time.perf_counter() - start:.2f} s)"
+        )
+        return 0
+    image = viz.render_state(jax.tree.map(np.asarray, state))
+    viz.save_png(image, out)
+    print(f"wrote {out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="waymax-lite", description=__doc__.split("\n")[0]
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    ev = sub.add_parser("eval", help="evaluate built-in SDC policies (AR/OR/CR/PR)")
+    ev.add_argument(
+        "--data", default="synthetic-val", help="synthetic split or WOMD glob"
+    )
+    ev.add_argument("--num", type=int, default=None, help="max scenarios")
+    ev.add_argument("--policies", default="log,constant_velocity,stationary")
+    ev.add_argument("--agents", choices=["idm", "log", "both"], default="idm")
+    ev.add_argument("--batch-size", type=int, default=32)
+    ev.add_argument("--out", default=None, help="results JSON path (+ .md table)")
+    ev.add_argument("--quiet", action="store_true")
+    ev.set_defaults(func=cmd_eval)
+    rd = sub.add_parser("render", help="render a scenario (PNG) or a rollout (GIF)")
+    rd.add_argument("--data", default="synthetic-val")
+    rd.add_argument("--index", type=int, default=0)
+    rd.add_argument("--rollout", default=None, help="built-in SDC policy to roll out")
+    rd.add_argument("--agents", choices=["idm", "log"], default="idm")
+    rd.add_argument("--out", required=True)
+    rd.set_defaults(func=cmd_render)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `waymax-lite` command."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Closed-loop rollout: one `lax.scan` over the simulation loop, and batched runs.
+
+Per step (carry = state, actor state, rng):
+  SDC actor and sim agents select their next poses -> merged update ->
+  `simulator.step`. The SDC metrics (overlap, offroad, LatentDriver progression and
+  route progression) are computed on every *pre-step* state, so an 80-step rollout
+  from t = 10 scores t = 10..89 exactly as the LatentDriver protocol does; with
+  `score_final_state=True` the final state t = 90 is scored too (upstream Waymax).
+
+`rollout` works on one unbatched scenario; `make_batched_rollout` wraps it as
+`jit(vmap(...))` over a leading batch axis.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from waymax_lite import agents as _agents
+from waymax_lite import datatypes, metrics, simulator
+
+AGENT_MODES = ("idm", "log")
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """Settings of one closed-loop episode.
+
+    Attributes:
+      num_steps: simulated steps (80 = t 10 -> 90 on WOMD).
+      agents: 'idm' (reactive: IDM route policy for every valid non-SDC object) or
+        'log' (non-reactive: log playback, objects appear/disappear as logged).
+      sim: validity rules of the update path.
+      idm: IDM parameters.
+      compute_metrics: compute the per-step SDC metrics.
+      score_final_state: also score the state after the last step.
+      road_edge_points: road-edge points kept near the SDC's log for offroad.
+      record_actor_state: stack the SDC actor's state of every step into the output.
+    """
+
+    num_steps: int = datatypes.NUM_FUTURE_STEPS
+    agents: str = "idm"
+    sim: simulator.SimConfig = dataclasses.field(default_factory=simulator.SimConfig)
+    idm: _agents.IDMConfig = dataclasses.field(default_factory=_agents.IDMConfig)
+    compute_metrics: bool = True
+    score_final_state: bool = False
+    road_edge_points: int = 1024
+    record_actor_state: bool = False
+
+    def __post_init__(self):
+        if self.agents not in AGENT_MODES:
+            raise ValueError(
+                f"RolloutConfig.agents must be one of {AGENT_MODES}, got {self.agents!r}"
+            )
+        if self.num_steps < 1:
+            raise ValueError(
+                f"RolloutConfig.num_steps must be >= 1, got {self.num_steps}"
+            )
+        if self.road_edge_points < 1:
+            raise ValueError("RolloutConfig.road_edge_points must be >= 1")
+
+
+@struct.dataclass
+class StepMetrics:
+    """SDC metrics of each scored state, each `(..., S)` with S scored steps."""
+
+    timestep: jax.Array  # [..., S] int32
+    overlap: jax.Array  # [..., S] bool
+    offroad: jax.Array  # [..., S] bool
+    progress: jax.Array  # [..., S] float, LatentDriver progression in [0, 1]
+    route_progress: jax.Array  # [..., S] float, sdc_paths progression (0 w/o paths)
+    valid: jax.Array  # [..., S] bool, SDC valid at that step
+
+
+@struct.dataclass
+class RolloutOutput:
+    """Result of a rollout.
+
+    Attributes:
+      final_state: the state after the last step; its `sim_trajectory` holds the
+        whole simulated episode (steps 0..timestep).
+      metrics: per-step SDC metrics.
+      actor_states: the SDC actor's state per step (leading step axis) when
+        `record_actor_state`, else None.
+    """
+
+    final_state: datatypes.SimulatorState
+    metrics: StepMetrics
+    actor_states: Any = None
+
+
+def sim_agents_actor(config: RolloutConfig) -> _agents.Actor:
+    """The actor for every object other than the SDC in the given agent mode."""
+    if config.agents == "idm":
+        return _agents.idm_route_actor(config.idm, _agents.valid_non_sdc_mask)
+    return _agents.log_playback_actor(_agents.non_sdc_mask)
+
+
+def _score(state, road_edges) -> StepMetrics:
+    result = metrics.sdc_metrics(state, road_edges)
+    return StepMetrics(
+        timestep=state.timestep,
+        overlap=result["overlap"].value > 0,
+        offroad=result["offroad"].value > 0,
+        progress=result["progression"].value,
+        route_progress=result["route_progression"].value,
+        valid=result["progression"].valid,
+    )
+
+
+def rollout(
+    scenario: datatypes.SimulatorState,
+    sdc_actor: _agents.Actor,
+    config: RolloutConfig = RolloutConfig(),
+    params: Any = None,
+    rng: jax.Array | None = None,
+) -> RolloutOutput:
+    """Runs one closed-loop episode of an unbatched scenario.
+
+    Args:
+      scenario: an unbatched state; it is `reset` to t = 10 first.
+      sdc_actor: the actor that drives the SDC (its mask selects the SDC).
+      config: rollout settings.
+      params: passed to the SDC actor's `select_action`.
+      rng: typed PRNG key, split per step; defaults to `jax.random.key(0)`.
+
+    Returns:
+      A `RolloutOutput` whose metrics have `num_steps` (+1) scored steps.
+    """
+    if rng is None:
+        rng = jax.random.key(0)
+    state = simulator.reset(scenario)
+    others = sim_agents_actor(config)
+    road_edges = metrics.prefilter_road_edges(state, config.road_edge_points)
+    init_rng, rng = jax.random.split(rng)
+    carry0 = (state, sdc_actor.init(init_rng, state), others.init(init_rng, state), rng)
+
+    def step(carry, _):
+        state, sdc_state, other_state, rng = carry
+        rng, sdc_rng, other_rng = jax.random.split(rng, 3)
+        scored = _score(state, road_edges) if config.compute_metrics else None
+        sdc_out = sdc_actor.select_action(params, state, sdc_state, sdc_rng)
+        other_out = others.select_action(None, state, other_state, other_rng)
+        # The SDC actor is merged last so it always wins on the SDC row.
+        update, controlled = _agents.merge_actor_outputs([other_out, sdc_out])
+        next_state = simulator.step(state, update, controlled, config.sim)
+        recorded = sdc_out.actor_state if config.record_actor_state else None
+        new_carry = (next_state, sdc_out.actor_state, other_out.actor_state, rng)
+        return new_carry, (scored, recorded)
+
+    (final, _, _, _), (scored, recorded) = jax.lax.scan(
+        step, carry0, xs=None, length=config.num_steps
+    )
+    if config.compute_metrics and config.score_final_state:
+        last = _score(final, road_edges)
+        scored = jax.tree.map(
+            lambda seq, x: jnp.concatenate([seq, x[None]], 0), scored, last
+        )
+    if scored is None:
+        n = config.num_steps
+        scored = StepMetrics(
+            timestep=jnp.zeros((n,), jnp.int32),
+            overlap=jnp.zeros((n,), bool),
+            offroad=jnp.zeros((n,), bool),
+            progress=jnp.zeros((n,), jnp.float32),
+            route_progress=jnp.zeros((n,), jnp.float32),
+            valid=jnp.zeros((n,), bool),
+        )
+    return RolloutOutput(final_state=final, metrics=scored, actor_states=recorded)
+
+
+def make_batched_rollout(
+    sdc_actor: _agents.Actor, config: RolloutConfig = RolloutConfig()
+) -> Callable[[Any, datatypes.SimulatorState, jax.Array], RolloutOutput]:
+    """Returns `jit(vmap(rollout))`: `fn(params, states (B, ...), rngs (B,))`.
+
+    Params are shared across the batch; each scenario gets its own key.
+    """
+
+    def one(params, scenario, rng):
+        return rollout(scenario, sdc_actor, config, params, rng)
+
+    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))

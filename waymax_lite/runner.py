@@ -1,0 +1,156 @@
+"""Batched closed-loop evaluation of SDC policies over many scenarios.
+
+`evaluate_policy` streams scenarios in fixed-size batches through one jitted
+`vmap(rollout)` (a partial last batch is padded by repeating its last scenario, so
+every call has the same shapes and nothing retraces), then scores each episode with
+the LatentDriver protocol (`evaluation.episode_results`) and aggregates
+(`evaluation.aggregate`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+from collections.abc import Iterable, Iterator
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from waymax_lite import agents, datatypes, dynamics, evaluation, rollout
+
+BUILTIN_POLICIES = ("log", "expert", "constant_velocity", "stationary")
+
+
+def builtin_sdc_actor(name: str) -> agents.Actor:
+    """A built-in SDC policy by name.
+
+    'log': log playback of the SDC (the "Logged Oracle"); 'expert': inverse of the
+    log through the bicycle model, then forward (kinematically limited replay);
+    'constant_velocity': keeps its current velocity; 'stationary': stays put.
+    """
+    if name == "log":
+        return agents.log_playback_actor(agents.sdc_mask)
+    if name == "expert":
+        return agents.expert_actor(dynamics.InvertibleBicycleModel(), agents.sdc_mask)
+    if name == "constant_velocity":
+        return agents.constant_velocity_actor(agents.sdc_mask)
+    if name == "stationary":
+        return agents.stationary_actor(agents.sdc_mask)
+    raise ValueError(f"unknown SDC policy {name!r}; choose from {BUILTIN_POLICIES}")
+
+
+@dataclasses.dataclass
+class EvalResult:
+    """Per-episode results and their aggregate.
+
+    Attributes:
+      episodes: name -> `(N,)` array (OR, CR, PR, AR@tau ..., intention, index).
+      summary: `evaluation.aggregate` output (x100 values, per class).
+      scenario_ids: the N scenario ids in evaluation order.
+      seconds: wall time of the rollouts (compile included).
+      scenario_steps: N x simulated steps.
+    """
+
+    episodes: dict[str, np.ndarray]
+    summary: dict[str, Any]
+    scenario_ids: list[str]
+    seconds: float
+    scenario_steps: int
+
+
+def batches(
+    scenarios: Iterable[datatypes.SimulatorState], batch_size: int
+) -> Iterator[tuple[datatypes.SimulatorState, int]]:
+    """Groups unbatched states into `(batch, num_real)`; the last one is padded."""
+    iterator = iter(scenarios)
+    while True:
+        chunk = list(itertools.islice(iterator, batch_size))
+        if not chunk:
+            return
+        num_real = len(chunk)
+        chunk += [chunk[-1]] * (batch_size - num_real)
+        host = [jax.tree.map(np.asarray, s) for s in chunk]
+        yield jax.tree.map(lambda *xs: np.stack(xs), *host), num_real
+
+
+def _intention(state: datatypes.SimulatorState) -> int:
+    log = jax.tree.map(np.asarray, state.log_trajectory)
+    sdc = int(np.argmax(np.asarray(state.object_metadata.is_sdc)))
+    xy = np.stack([log.x[sdc], log.y[sdc]], -1)
+    return int(evaluation.intention_class(xy, log.yaw[sdc], log.valid[sdc]))
+
+
+def evaluate_policy(
+    scenarios: Iterable[datatypes.SimulatorState],
+    sdc_actor: agents.Actor,
+    config: rollout.RolloutConfig = rollout.RolloutConfig(),
+    params: Any = None,
+    batch_size: int = 32,
+    seed: int = 0,
+    progress: bool = True,
+    total: int | None = None,
+    description: str = "eval",
+) -> EvalResult:
+    """Rolls out `sdc_actor` on every scenario and scores the episodes.
+
+    Args:
+      scenarios: unbatched states of equal capacities.
+      sdc_actor: the SDC policy.
+      config: rollout settings (agent mode, steps).
+      params: the actor's params (shared by all scenarios).
+      batch_size: scenarios per jitted call.
+      seed: base seed; scenario i gets `fold_in(key(seed), i)`.
+      progress: show a tqdm progress bar.
+      total: number of scenarios, for the progress bar.
+      description: progress-bar label.
+
+    Returns:
+      An `EvalResult`.
+    """
+    import time
+
+    from tqdm.auto import tqdm
+
+    fn = rollout.make_batched_rollout(sdc_actor, config)
+    base = jax.random.key(seed)
+    per_step: dict[str, list[np.ndarray]] = {}
+    intentions, ids = [], []
+    bar = tqdm(total=total, desc=description, unit="scn", disable=not progress)
+    start = time.perf_counter()
+    offset = 0
+    for batch, num_real in batches(scenarios, batch_size):
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(
+            jnp.arange(offset, offset + batch_size)
+        )
+        out = fn(params, batch, keys)
+        m = jax.tree.map(lambda x: np.asarray(x)[:num_real], out.metrics)
+        for name in ("overlap", "offroad", "progress", "valid", "route_progress"):
+            per_step.setdefault(name, []).append(getattr(m, name))
+        for i in range(num_real):
+            one = jax.tree.map(lambda x, i=i: x[i], batch)
+            intentions.append(_intention(one))
+            ids.append(datatypes.decode_scenario_id(one.scenario_id))
+        offset += num_real
+        bar.update(num_real)
+    bar.close()
+    seconds = time.perf_counter() - start
+    if offset == 0:
+        raise ValueError("evaluate_policy got no scenarios")
+    steps = {k: np.concatenate(v, 0) for k, v in per_step.items()}
+    episodes = evaluation.episode_results(
+        steps["overlap"], steps["offroad"], steps["progress"], steps["valid"]
+    )
+    episodes = {k: np.asarray(v) for k, v in episodes.items()}
+    intention = np.asarray(intentions, np.int32)
+    episodes["intention"] = intention
+    episodes["route_progress"] = steps["route_progress"][:, -1]
+    summary = evaluation.aggregate(episodes, intention)
+    return EvalResult(
+        episodes=episodes,
+        summary=summary,
+        scenario_ids=ids,
+        seconds=seconds,
+        scenario_steps=offset * config.num_steps,
+    )
