@@ -55,7 +55,8 @@ class RolloutConfig:
     def __post_init__(self):
         if self.agents not in AGENT_MODES:
             raise ValueError(
-                f"RolloutConfig.agents must be one of {AGENT_MODES}, got {self.agents!r}"
+                f"RolloutConfig.agents must be one of {AGENT_MODES}, "
+                f"got {self.agents!r}"
             )
         if self.num_steps < 1:
             raise ValueError(

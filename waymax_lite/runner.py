@@ -125,7 +125,7 @@ def evaluate_policy(
             jnp.arange(offset, offset + batch_size)
         )
         out = fn(params, batch, keys)
-        m = jax.tree.map(lambda x: np.asarray(x)[:num_real], out.metrics)
+        m = jax.tree.map(lambda x, n=num_real: np.asarray(x)[:n], out.metrics)
         for name in ("overlap", "offroad", "progress", "valid", "route_progress"):
             per_step.setdefault(name, []).append(getattr(m, name))
         for i in range(num_real):
