@@ -1,0 +1,52 @@
+"""The one error class raised by the WOMD readers and the shard reader."""
+
+from __future__ import annotations
+
+import os
+
+
+class DataError(ValueError):
+    """Bad input data: damaged file, wrong field shape, missing key, bad proto.
+
+    The message always names the file, the record index and the field, e.g.
+    ``"file.tfrecord: record 0: field 'state/past/x': expected 1280 values, got 1279"``.
+
+    Attributes:
+      path: the file (or a description of the in-memory source).
+      record: the 0-based record index inside the file, or None.
+      field: the offending field / array name, or None.
+      reason: the bare reason, without the location prefix.
+    """
+
+    def __init__(
+        self,
+        reason: str,
+        path: str | os.PathLike | None = None,
+        record: int | None = None,
+        field: str | None = None,
+    ):
+        self.path = None if path is None else os.fspath(path)
+        self.record = record
+        self.field = field
+        self.reason = reason
+        super().__init__(_format(reason, self.path, record, field))
+
+    def located(
+        self, path: str | os.PathLike | None = None, record: int | None = None
+    ) -> DataError:
+        """Returns a copy with the path / record filled in where still unknown."""
+        return DataError(
+            self.reason,
+            self.path if self.path is not None else path,
+            self.record if self.record is not None else record,
+            self.field,
+        )
+
+
+def _format(reason, path, record, field) -> str:
+    parts = [
+        f"{path if path is not None else '<bytes>'}",
+        f"record {record if record is not None else '?'}",
+        f"field {field!r}" if field is not None else "field <framing>",
+    ]
+    return ": ".join(parts) + f": {reason}"
