@@ -1,0 +1,156 @@
+"""Optimizer: global-norm clipping + AdamW with warmup-cosine decay and a decay mask.
+
+PLUTO (see `carplan.md` §5) trains with AdamW (beta 0.9/0.999, lr 1e-3, weight decay
+1e-4 on Linear/Conv/attention weights only), gradient clipping at global norm 5, and a
+per-epoch schedule of 3 warmup epochs followed by cosine decay to 1e-6 over 22 epochs.
+Here the schedule is the smooth per-step version: linear warmup over
+`warmup_fraction` (3/25 = 12 %) of the run, then cosine decay to `end_learning_rate`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import optax
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """Optimizer settings (PLUTO's, with the schedule expressed per step).
+
+    Attributes:
+      learning_rate: peak learning rate reached at the end of warmup.
+      end_learning_rate: learning rate at the end of the cosine decay.
+      warmup_fraction: share of the total steps spent in linear warmup from 0.
+      warmup_steps: explicit warmup length; overrides `warmup_fraction` when >= 0.
+      weight_decay: decoupled AdamW weight decay applied to masked-in kernels.
+      b1: Adam first-moment decay.
+      b2: Adam second-moment decay.
+      eps: Adam epsilon.
+      grad_clip: clip gradients to this global norm (0 disables clipping).
+      decay_param_names: parameter leaf names that receive weight decay (the
+        kernels of Dense/Conv/attention projections and stacked expert kernels).
+        Biases, LayerNorm scales, embeddings and raw learned tensors are excluded.
+    """
+
+    learning_rate: float = 1e-3
+    end_learning_rate: float = 1e-6
+    warmup_fraction: float = 0.12
+    warmup_steps: int = -1
+    weight_decay: float = 1e-4
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    grad_clip: float = 5.0
+    decay_param_names: tuple[str, ...] = ("kernel",)
+
+    def __post_init__(self):
+        if not self.learning_rate > 0:
+            raise ValueError(
+                f"OptimConfig.learning_rate must be > 0, got {self.learning_rate!r}"
+            )
+        if self.end_learning_rate < 0:
+            raise ValueError(
+                "OptimConfig.end_learning_rate must be >= 0, got "
+                f"{self.end_learning_rate!r}"
+            )
+        if not 0.0 <= self.warmup_fraction < 1.0:
+            raise ValueError(
+                "OptimConfig.warmup_fraction must be in [0, 1), got "
+                f"{self.warmup_fraction!r}"
+            )
+        if self.weight_decay < 0:
+            raise ValueError(
+                f"OptimConfig.weight_decay must be >= 0, got {self.weight_decay!r}"
+            )
+        if self.grad_clip < 0:
+            raise ValueError(
+                f"OptimConfig.grad_clip must be >= 0, got {self.grad_clip!r}"
+            )
+        # JSON round trips turn tuples into lists; keep the field hashable.
+        object.__setattr__(self, "decay_param_names", tuple(self.decay_param_names))
+
+
+def num_warmup_steps(config: OptimConfig, total_steps: int) -> int:
+    """Warmup length in steps for a run of `total_steps` steps."""
+    if config.warmup_steps >= 0:
+        return min(config.warmup_steps, max(total_steps - 1, 0))
+    return int(round(config.warmup_fraction * total_steps))
+
+
+def make_schedule(config: OptimConfig, total_steps: int) -> optax.Schedule:
+    """Linear warmup from 0 to the peak, then cosine decay to the end value.
+
+    Args:
+      config: optimizer settings.
+      total_steps: number of optimizer steps of the whole run (>= 1).
+
+    Returns:
+      `schedule(step) -> learning rate`, a pure jittable function.
+    """
+    if total_steps < 1:
+        raise ValueError(f"total_steps must be >= 1, got {total_steps}")
+    warmup = num_warmup_steps(config, total_steps)
+    return optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=config.learning_rate,
+        warmup_steps=warmup,
+        decay_steps=max(total_steps, warmup + 1),
+        end_value=config.end_learning_rate,
+    )
+
+
+def decay_mask(params: Any, names: tuple[str, ...] = ("kernel",)) -> Any:
+    """Boolean pytree: True for the leaves that receive weight decay.
+
+    A leaf decays when its last path key is in `names` and it has at least two
+    dimensions (matrices and stacked expert kernels). Everything else (biases,
+    LayerNorm `scale`, `embedding` tables, learned queries/positions) does not.
+
+    Args:
+      params: parameter pytree (nested dicts as produced by Flax Linen).
+      names: leaf names that decay.
+
+    Returns:
+      A pytree of Python bools with the structure of `params`.
+    """
+
+    def _leaf(path, leaf) -> bool:
+        last = path[-1] if path else None
+        key = getattr(last, "key", getattr(last, "name", None))
+        return key in names and getattr(leaf, "ndim", 0) >= 2
+
+    return jax.tree_util.tree_map_with_path(_leaf, params)
+
+
+def make_optimizer(
+    config: OptimConfig, total_steps: int
+) -> tuple[optax.GradientTransformation, Callable[[Any], Any]]:
+    """Builds the optax chain and returns it with its learning-rate schedule.
+
+    Args:
+      config: optimizer settings.
+      total_steps: number of optimizer steps of the whole run.
+
+    Returns:
+      `(tx, schedule)`: `tx = chain(clip_by_global_norm, adamw(schedule, mask))`.
+    """
+    schedule = make_schedule(config, total_steps)
+    names = tuple(config.decay_param_names)
+    parts = []
+    if config.grad_clip > 0:
+        parts.append(optax.clip_by_global_norm(config.grad_clip))
+    parts.append(
+        optax.adamw(
+            learning_rate=schedule,
+            b1=config.b1,
+            b2=config.b2,
+            eps=config.eps,
+            weight_decay=config.weight_decay,
+            mask=lambda p: decay_mask(p, names),
+        )
+    )
+    return optax.chain(*parts), schedule
