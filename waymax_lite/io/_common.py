@@ -151,3 +151,17 @@ def assemble_state(
             timestep=timestep,
         )
     return jax.tree.map(np.asarray, state)
+
+
+def empty_paths(p: int, q: int) -> dt.Paths:
+    """All-invalid `Paths` of shape `(p, q)` as numpy arrays."""
+    shape = (p, q)
+    return dt.Paths(
+        x=np.full(shape, -1.0, np.float32),
+        y=np.full(shape, -1.0, np.float32),
+        z=np.full(shape, -1.0, np.float32),
+        ids=np.full(shape, -1, np.int32),
+        valid=np.zeros(shape, bool),
+        arc_length=np.full(shape, -1.0, np.float32),
+        on_route=np.zeros((p, 1), bool),
+    )

@@ -44,9 +44,8 @@ class DataError(ValueError):
 
 
 def _format(reason, path, record, field) -> str:
-    parts = [
-        f"{path if path is not None else '<bytes>'}",
-        f"record {record if record is not None else '?'}",
-        f"field {field!r}" if field is not None else "field <framing>",
-    ]
+    parts = [str(path) if path is not None else "<bytes>"]
+    if record is not None:
+        parts.append(f"record {record}")
+    parts.append(f"field {field!r}" if field is not None else "field <unknown>")
     return ": ".join(parts) + f": {reason}"

@@ -240,7 +240,7 @@ def _paths(r, config: DatasetConfig):
     p_cap, q_cap = config.num_paths, config.num_points_per_path
     ok = "path_samples/on_route"
     if not (config.include_sdc_paths and r.has(ok)):
-        return dt.Paths(**_empty_paths(p_cap, q_cap))
+        return _common.empty_paths(p_cap, q_cap)
     n_p = len(r.int(ok))
     vk = "path_samples/valid"
     valid = r.multiple(vk, max(n_p, 1), "i")
@@ -268,19 +268,6 @@ def _paths(r, config: DatasetConfig):
         valid=_common.fit(_common.fit(valid, p_cap, False, 0), q_cap, False, 1),
         arc_length=f(arc, -1.0, np.float32),
         on_route=_common.fit(on_route, p_cap, False, 0),
-    )
-
-
-def _empty_paths(p, q):
-    shape = (p, q)
-    return dict(
-        x=np.full(shape, -1.0, np.float32),
-        y=np.full(shape, -1.0, np.float32),
-        z=np.full(shape, -1.0, np.float32),
-        ids=np.full(shape, -1, np.int32),
-        valid=np.zeros(shape, bool),
-        arc_length=np.full(shape, -1.0, np.float32),
-        on_route=np.zeros((p, 1), bool),
     )
 
 
