@@ -294,11 +294,8 @@ def test_batch_dims_and_jit(model, batch):
 
 def test_bicycle_round_trip_on_real_log(womd_example_path):
     io = pytest.importorskip("waymax_lite.io")
-    if not hasattr(io, "load_womd"):
-        pytest.skip("waymax_lite.io.load_womd not available yet")
-    state = io.load_womd(womd_example_path)
-    state = jax.tree.map(lambda a: a[0] if a.ndim and a.shape[0] == 1 else a, state)
-    log = state.log_trajectory
+    state = next(iter(io.load_womd(womd_example_path)))
+    log = jax.tree.map(jnp.asarray, state.log_trajectory)
     model = dynamics.InvertibleBicycleModel()
     ts = jnp.arange(log.num_timesteps - 1)
 
@@ -314,7 +311,9 @@ def test_bicycle_round_trip_on_real_log(womd_example_path):
     err = np.asarray(err)[np.asarray(ok)]
     assert err.size > 1000
     # One-step position error of inverse-then-forward against the logged next
-    # position: limited by how well the logged velocities integrate to the
-    # logged positions (not by the model).
-    assert float(np.median(err)) < 0.05, np.median(err)
-    assert float(np.percentile(err, 99)) < 0.5, np.percentile(err, 99)
+    # position; limited by how well the logged velocities integrate to the
+    # logged positions, not by the model. Measured on scene a3bb37c25ce56418
+    # (6,005 valid transitions): median 0.009 m, p99 0.149 m, max 0.53 m.
+    assert float(np.median(err)) < 0.02, np.median(err)
+    assert float(np.percentile(err, 99)) < 0.3, np.percentile(err, 99)
+    assert float(err.max()) < 1.0, err.max()
