@@ -10,11 +10,13 @@ Waymax users report 0.2-9 s per plotted frame and 70-80 s for a 9 s video
   and box-filters it down by `supersample` (anti-aliasing), then writes text
   and the scale bar at the final resolution.
 
-Measured (2-core CPU, Pillow 13, 640 px, supersample 2, a synthetic scene with
-128 valid objects and 20,000 valid roadgraph points): about 9 ms per frame with
-a cached roadgraph layer (about 7 ms without anti-aliasing, `supersample=1`);
-the one-off layer build takes about 0.25 s. The real WOMD scene renders at
-the same speed.
+Measured (2-core CPU, Pillow 13, 640 px frames, supersample 2): a synthetic
+scene with 128 valid objects, 20,000 valid roadgraph points, 16 lights and a
+6-plan overlay takes 6-10 ms per frame once its roadgraph layer is cached
+(about 3 ms with `supersample=1`); the one-off layer build takes about 0.1 s.
+The real WOMD tf.Example scene (128 objects, 20,000 points) takes 4-5 ms per
+frame, so a 91-frame rollout renders in well under a second (GIF encoding adds
+about 10 ms per frame). Waymax's matplotlib plots take 0.2-9 s per frame.
 
 Coordinates: the view is centred on the SDC (or a given point), +x to the
 right and +y up, `view_radius_m` metres from the centre to each image edge.
@@ -645,9 +647,9 @@ def render_state(
 ) -> np.ndarray:
     """Draws one top-down frame of an unbatched state.
 
-    About 9 ms per 640 px frame on a 2-core CPU for 128 objects and 20,000
+    6-10 ms per 640 px frame on a 2-core CPU for 128 objects and 20,000
     roadgraph points, once the scenario's roadgraph layer is cached (the first
-    call per scenario and scale builds it in about 0.25 s).
+    call per scenario and scale builds it in about 0.1 s).
 
     Args:
       state: one unbatched `SimulatorState` (numpy or jax arrays inside).

@@ -314,13 +314,21 @@ def test_compose_grid():
         viz.compose_grid([], cols=2)
 
 
-def test_real_womd_scene(womd_example_path, tmp_path):
+def _load_real(path):
     io = pytest.importorskip("waymax_lite.io")
     if not hasattr(io, "load_womd"):
         pytest.skip("waymax_lite.io.load_womd is not available yet")
-    state = io.load_womd(womd_example_path)
-    if state.shape:  # a loader may return a batch of one
-        state = datatypes.unstack_state(state, 0)
+    loaded = io.load_womd(path)
+    if not isinstance(loaded, datatypes.SimulatorState):  # a stream of states
+        loaded = next(iter(loaded))
+    if loaded.shape:  # a loader may return a batch of one
+        loaded = datatypes.unstack_state(loaded, 0)
+    return loaded
+
+
+@pytest.mark.parametrize("fixture", ["womd_example_path", "womd_scenario_path"])
+def test_real_womd_scene(fixture, request, tmp_path):
+    state = _load_real(request.getfixturevalue(fixture))
     img = viz.render_state(state)
     assert img.shape == (640, 640, 3)
     np.testing.assert_array_equal(img[320, 320], viz.SDC_COLOR)
