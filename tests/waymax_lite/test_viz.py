@@ -33,7 +33,7 @@ def _roadgraph(with_points=True):
         types.extend([t] * len(x))
         ids.extend([i] * len(x))
 
-    line = np.arange(-30.0, 31.0)
+    line = np.arange(-30.0, 121.0)
     add(line, np.full_like(line, -2.0), 2, 1)  # lane centre
     add(line, np.full_like(line, 0.0 - 4.0), 6, 2)  # broken white
     add(line, np.full_like(line, 4.0), 12, 3)  # solid double yellow
@@ -255,6 +255,36 @@ def test_use_log_and_sim_beyond_timestep(state):
 def test_far_away_view_renders_background(state):
     img = _render(state, t=10, center=(5000.0, 5000.0), show_header=False)
     np.testing.assert_array_equal(img[SIZE // 2, SIZE // 2], viz.BACKGROUND)
+
+
+def test_roadgraph_layer_is_built_once_per_scenario(state):
+    viz.clear_cache()
+    _render(state, t=10)
+    (layer,) = viz._LAYERS.values()
+    for t in (15, 20, 30):
+        _render(state, t=t)
+    assert len(viz._LAYERS) == 1 and next(iter(viz._LAYERS.values())) is layer
+    _render(_state(with_points=False), t=10)  # no roadgraph: nothing cached
+    assert len(viz._LAYERS) == 1
+
+
+def test_oversized_roadgraph_uses_a_partial_layer(state, monkeypatch):
+    """With a tiny pixel budget the layer covers only the view; moving far away
+    rebuilds it, and the road edge is still drawn in both frames."""
+    full = {t: _render(state, t=t, use_log=True, show_header=False) for t in (10, 60)}
+    monkeypatch.setattr(viz, "_MAX_LAYER_PIXELS", 1000)
+    monkeypatch.setattr(viz, "_LAYERS", type(viz._LAYERS)())
+    for t, sdc_x in ((10, 0.0), (60, 50.0)):
+        img = _render(state, t=t, use_log=True, show_header=False)
+        layer = next(iter(viz._LAYERS.values()))
+        # Not the whole roadgraph (x in [-35, 125]), just around the view.
+        assert layer.x0 >= sdc_x - 3 * RADIUS - 1e-3
+        assert layer.x1 <= sdc_x + 3 * RADIUS + 1e-3
+        r, c = _pixel(-18 + sdc_x, -7, cx=sdc_x)
+        assert img[r, c].max() < 60  # road edge
+        np.testing.assert_array_equal(img[SIZE // 2, SIZE // 2], viz.SDC_COLOR)
+        # Same picture up to a sub-pixel shift of the crop.
+        assert np.mean(np.any(img != full[t], axis=-1)) < 0.1
 
 
 def test_render_rollout_frames_and_plans(state):
