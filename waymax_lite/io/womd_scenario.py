@@ -135,11 +135,11 @@ def _roadgraph(sc, cap, spacing, path, record) -> dt.RoadgraphPoints:
             pts = _points([msg.position])
         else:
             pts = _points(msg.polygon if kind in _POLYGONS else msg.polyline)
-        if len(pts) == 0:
-            continue
         sub = msg.type if n_types > 1 else 0
         if not 0 <= sub < n_types:
             raise DataError(f"unknown type {sub}", path, record, where + ".type")
+        if len(pts) == 0:
+            continue
         fid = _int32(feat.id, path, record, f"map_features[{i}].id")
         entries.append((group, i, pts, kind in _POLYGONS, offset + sub, fid))
     entries.sort(key=lambda e: (e[0], e[1]))
