@@ -297,3 +297,12 @@ def test_mixed_formats_by_glob(womd_example_path, tmp_path, raw):
     states = list(io.load_womd([str(tmp_path / "*.tfrecord")]))
     ids = [dt.decode_scenario_id(s.scenario_id) for s in states]
     assert ids == ["637f20cafde22ff8", "a3bb37c25ce56418"]
+
+
+def test_detect_format(raw, womd_example_path):
+    assert io.detect_format(raw) == "scenario"
+    assert io.detect_format(next(io.read_tfrecord(womd_example_path))) == "example"
+    with pytest.raises(io.DataError, match="empty record"):
+        io.detect_format(b"")
+    with pytest.raises(ValueError, match="format must be one of"):
+        io.load_womd_bytes(raw, format="proto")

@@ -105,3 +105,13 @@ def test_missing_paths(tmp_path):
         io.expand_paths(str(tmp_path / "none-*"))
     with pytest.raises(io.DataError, match="no such file"):
         io.expand_paths(tmp_path / "absent.tfrecord")
+
+
+def test_data_error_fields_and_pickle():
+    import pickle
+
+    e = io.DataError("bad", "f.tfrecord", 2, "state/x")
+    assert str(e) == "f.tfrecord: record 2: field 'state/x': bad"
+    again = pickle.loads(pickle.dumps(e))
+    assert str(again) == str(e) and again.field == "state/x" and again.record == 2
+    assert isinstance(e, ValueError)

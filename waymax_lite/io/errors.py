@@ -31,16 +31,8 @@ class DataError(ValueError):
         self.reason = reason
         super().__init__(_format(reason, self.path, record, field))
 
-    def located(
-        self, path: str | os.PathLike | None = None, record: int | None = None
-    ) -> DataError:
-        """Returns a copy with the path / record filled in where still unknown."""
-        return DataError(
-            self.reason,
-            self.path if self.path is not None else path,
-            self.record if self.record is not None else record,
-            self.field,
-        )
+    def __reduce__(self):  # keeps the fields through pickling (worker processes)
+        return DataError, (self.reason, self.path, self.record, self.field)
 
 
 def _format(reason, path, record, field) -> str:

@@ -32,7 +32,7 @@ _SCENARIO_PKG = "waymax_lite_io.womd"
 
 def _msg(file_proto, name, fields, oneofs=(), nested=()):
     """Adds a message `name` with `fields = [(name, number, type, label, oneof)]`."""
-    m = file_proto.message_type.add() if file_proto is not None else None
+    m = file_proto.message_type.add()
     return _fill(m, name, fields, oneofs, nested, file_proto.package)
 
 
