@@ -374,7 +374,7 @@ class TrafficLights:
         shape = (num_lights, num_timesteps)
         f = jnp.full(shape, -1.0, jnp.float32)
         i = jnp.full(shape, -1, jnp.int32)
-        return cls(f, f, f, jnp.zeros(shape, jnp.int32), i, jnp.zeros(shape, bool))
+        return cls(f, f, f, i, i, jnp.zeros(shape, bool))
 
     def validate(self) -> None:
         _check_fields(
