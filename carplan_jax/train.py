@@ -239,7 +239,7 @@ def make_train_step(
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
             state.params, batch, key
         )
-        grad_norm = optax.global_norm(grads)
+        grad_norm = optax.tree.norm(grads)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
@@ -440,6 +440,7 @@ def train(
     task: Task | None = None,
     progress: bool = True,
     num_devices: int | None = None,
+    stop_after: int | None = None,
 ) -> dict[str, Any]:
     """Trains (or resumes training) and returns a summary.
 
@@ -450,6 +451,8 @@ def train(
       task: the model/data parts (default: `make_task(config)`).
       progress: show a tqdm progress bar.
       num_devices: use only the first N local devices (default: all).
+      stop_after: stop (with a final checkpoint) once this step is reached,
+        without changing the schedule's length `train.num_steps`.
 
     Returns:
       `{'step', 'train': last averaged train metrics, 'val': last validation,
@@ -499,6 +502,7 @@ def train(
             mesh,
             manager,
             progress,
+            stop_after,
         )
     finally:
         checkpointing.wait(manager)
@@ -517,6 +521,7 @@ def _run(
     mesh,
     manager,
     progress,
+    stop_after,
 ) -> dict[str, Any]:
     rep = replicated(mesh)
     abstract = train_state.abstract(task.init_params, tx, tcfg.seed)
@@ -604,7 +609,8 @@ def _run(
         return val
 
     try:
-        while step < tcfg.num_steps:
+        end = tcfg.num_steps if stop_after is None else min(stop_after, tcfg.num_steps)
+        while step < end:
             t0 = time.perf_counter()
             try:
                 batch = next(prefetcher)
@@ -639,7 +645,7 @@ def _run(
             for k, v in metrics.items():
                 window[k] = window.get(k, 0.0) + v
             window_n += 1
-            if step % tcfg.log_every == 0 or step == tcfg.num_steps:
+            if step % tcfg.log_every == 0 or step == end:
                 dt = time.perf_counter() - window_t0
                 last_train = {k: v / window_n for k, v in window.items()}
                 entry = {
@@ -664,13 +670,9 @@ def _run(
             if bar is not None:
                 bar.update(1)
             val_now = tcfg.eval_every and step % tcfg.eval_every == 0
-            if val_now and step < tcfg.num_steps:
+            if val_now and step < end:
                 last_val = validate(step)
-            if (
-                tcfg.ckpt_every
-                and step % tcfg.ckpt_every == 0
-                and step < tcfg.num_steps
-            ):
+            if tcfg.ckpt_every and step % tcfg.ckpt_every == 0 and step < end:
                 save(step, last_val if val_now else None)
         if step > start_step or last_saved != step:
             last_val = validate(step) or last_val

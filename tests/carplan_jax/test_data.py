@@ -1,0 +1,138 @@
+"""Tests of the host input pipeline: index schedules, host slices, prefetching."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from carplan_jax import data
+
+
+def test_endless_indices_are_fresh_and_pure():
+    a = data.global_indices(3, 8, seed=1)
+    b = data.global_indices(3, 8, seed=1)
+    np.testing.assert_array_equal(a, b)
+    seen = np.concatenate([data.global_indices(s, 8, seed=1) for s in range(10)])
+    assert len(np.unique(seen)) == 80
+    # Never the held-out range, and different seeds give disjoint streams.
+    assert seen.min() >= data.HOLDOUT_SIZE
+    other = np.concatenate([data.global_indices(s, 8, seed=2) for s in range(10)])
+    assert not set(seen) & set(other)
+
+
+@pytest.mark.parametrize("n,batch", [(10, 4), (8, 8), (5, 3)])
+def test_finite_indices_cover_each_epoch(n, batch):
+    steps = 4 * n  # several epochs
+    flat = np.concatenate(
+        [data.global_indices(s, batch, seed=0, num_examples=n) for s in range(steps)]
+    )
+    for e in range(len(flat) // n):
+        epoch = flat[e * n : (e + 1) * n]
+        np.testing.assert_array_equal(np.sort(epoch), np.arange(n))
+    # Epochs are differently ordered (shuffled) and the order depends on the seed.
+    assert not np.array_equal(flat[:n], flat[n : 2 * n]) or n < 3
+    other = np.concatenate(
+        [data.global_indices(s, batch, seed=7, num_examples=n) for s in range(steps)]
+    )
+    assert not np.array_equal(flat, other)
+
+
+def test_unshuffled_indices_are_in_order():
+    idx = data.global_indices(2, 4, seed=0, num_examples=6, shuffle=False)
+    np.testing.assert_array_equal(idx, [2, 3, 4, 5])
+
+
+def test_resume_schedule_equals_uninterrupted():
+    full = [data.global_indices(s, 4, seed=3, num_examples=9) for s in range(12)]
+    resumed = [data.global_indices(s, 4, seed=3, num_examples=9) for s in range(5, 12)]
+    for a, b in zip(full[5:], resumed, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_host_slices_partition_the_global_batch():
+    idx = np.arange(12) * 10
+    parts = [data.host_slice(idx, i, 3) for i in range(3)]
+    np.testing.assert_array_equal(np.concatenate(parts), idx)
+    with pytest.raises(data.DataError, match="divisible"):
+        data.host_slice(idx, 0, 5)
+
+
+def test_empty_source_raises():
+    with pytest.raises(data.DataError, match="empty"):
+        data.global_indices(0, 2, seed=0, num_examples=0)
+
+
+def test_stack_and_pad():
+    samples = [{"a": np.full((2,), i), "b": {"c": np.float32(i)}} for i in range(3)]
+    padded, valid = data.pad_batch(samples, 5)
+    batch = data.stack(padded)
+    assert batch["a"].shape == (5, 2) and batch["b"]["c"].shape == (5,)
+    np.testing.assert_array_equal(batch["b"]["c"], [0, 1, 2, 2, 2])
+    np.testing.assert_array_equal(valid, [1, 1, 1, 0, 0])
+
+
+def test_prefetcher_keeps_order_and_bounds_the_queue():
+    produced = []
+
+    def source():
+        for i in range(20):
+            produced.append(i)
+            yield i
+
+    with data.Prefetcher(source(), size=2, transform=lambda x: x * 10) as it:
+        time.sleep(0.2)
+        # At most `size` queued plus one being put: the producer is bounded.
+        assert len(produced) <= 4
+        out = list(it)
+    assert out == [i * 10 for i in range(20)]
+    assert it.stats.batches == 20
+
+
+def test_prefetcher_reraises_producer_errors():
+    def source():
+        yield 1
+        raise data.DataError("broken shard")
+
+    it = data.Prefetcher(source(), size=1)
+    assert next(it) == 1
+    with pytest.raises(data.DataError, match="broken shard"):
+        next(it)
+    it.close()
+
+
+def test_prefetcher_close_stops_an_endless_producer():
+    def source():
+        i = 0
+        while True:
+            i += 1
+            yield i
+
+    it = data.Prefetcher(source(), size=1)
+    next(it)
+    it.close()
+    assert not it._thread.is_alive()
+    assert threading.active_count() >= 1
+
+
+def test_prefetcher_measures_waiting():
+    def slow():
+        for i in range(3):
+            time.sleep(0.05)
+            yield i
+
+    with data.Prefetcher(slow(), size=1) as it:
+        list(it)
+    assert it.stats.wait_s > 0.05
+    assert it.stats.produce_s > 0.1
+
+
+def test_expand_paths(tmp_path):
+    for name in ("b.npz", "a.npz", "c.txt"):
+        (tmp_path / name).write_text("x")
+    paths = data.expand_paths(str(tmp_path / "*.npz"))
+    assert [p.rsplit("/", 1)[-1] for p in paths] == ["a.npz", "b.npz"]
+    with pytest.raises(data.DataError, match="no readable data files"):
+        data.expand_paths(str(tmp_path / "missing-*.tfrecord"))

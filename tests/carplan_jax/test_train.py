@@ -1,0 +1,491 @@
+"""Tests of the train step, the loop, resume, NaN handling, multi-device and CLI.
+
+Most tests use a tiny stand-in task (a linear model on seeded data) so they are
+fast; the CarPLAN `tiny` config is exercised at the end of the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from carplan_jax import checkpointing, data, optim, train, train_state
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+THIS = pathlib.Path(__file__).resolve()
+
+
+# ----------------------------------------------------------------------------
+# A stand-in task.
+
+_W_TRUE = np.array([[1.0, -2.0], [0.5, 0.0], [0.0, 1.5], [-1.0, 0.3]], np.float32)
+_NUM_EXAMPLES = 40
+
+
+def _example(i: int) -> dict[str, np.ndarray]:
+    x = np.random.default_rng(int(i)).normal(size=4).astype(np.float32)
+    return {"x": x, "y": (x @ _W_TRUE).astype(np.float32)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyModel:
+    width: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyConfig:
+    name: str = "toy"
+    model: ToyModel = ToyModel()
+    optim: optim.OptimConfig = optim.OptimConfig(learning_rate=0.05, warmup_steps=2)
+    train: train.TrainConfig = train.TrainConfig(
+        batch_size=8,
+        num_steps=12,
+        log_every=1,
+        eval_every=4,
+        ckpt_every=4,
+        eval_size=8,
+        eval_batch_size=4,
+        prefetch=2,
+    )
+
+
+def toy_task(config: ToyConfig, sleep: float = 0.0, nan_at: int = -1) -> train.Task:
+    tcfg = config.train
+    width = config.model.width
+
+    def init_params(key):
+        return {
+            "dense": {
+                "kernel": 0.1 * jax.random.normal(key, (width, 2)),
+                "bias": jnp.zeros((2,)),
+            },
+            "norm": {"scale": jnp.ones((2,))},
+        }
+
+    def predict(params, x):
+        d = params["dense"]
+        return (x @ d["kernel"] + d["bias"]) * params["norm"]["scale"]
+
+    def loss_fn(params, batch, key):
+        err = predict(params, batch["x"]) - batch["y"]
+        # The per-step key matters: a tiny key-dependent term.
+        err = err + 1e-3 * jax.random.normal(key, err.shape)
+        mse = jnp.mean(err**2)
+        l1 = jnp.mean(jnp.abs(err))
+        bad = jnp.any(batch["poison"])
+        mse = jnp.where(bad, jnp.nan, mse)
+        return mse + 0.1 * l1, {"mse": mse, "l1": l1}
+
+    def eval_fn(params, batch):
+        err = predict(params, batch["x"]) - batch["y"]
+        return {"ade": jnp.sqrt(jnp.sum(err**2, -1))}
+
+    def make_batch(step):
+        idx = data.host_slice(
+            data.global_indices(
+                step, tcfg.batch_size, seed=tcfg.seed, num_examples=_NUM_EXAMPLES
+            )
+        )
+        batch = data.stack([_example(i) for i in idx])
+        batch["poison"] = np.full((len(idx),), step == nan_at)
+        return batch
+
+    def train_batches(start):
+        step = start
+        while True:
+            if sleep:
+                time.sleep(sleep)
+            yield make_batch(step)
+            step += 1
+
+    def eval_batches():
+        for s in range(0, tcfg.eval_size, tcfg.eval_batch_size):
+            samples = [_example(10_000 + i) for i in range(s, s + tcfg.eval_batch_size)]
+            yield data.stack(samples), np.ones(len(samples), bool)
+
+    return train.Task(
+        init_params=init_params,
+        loss_fn=loss_fn,
+        eval_fn=eval_fn,
+        train_batches=train_batches,
+        eval_batches=eval_batches,
+        export_params=lambda p: {"policy": p["dense"]},
+    )
+
+
+def _state_and_step(config=ToyConfig(), task=None):
+    task = task or toy_task(config)
+    tx, sched = optim.make_optimizer(config.optim, config.train.num_steps)
+    state = train_state.init(task.init_params, tx, 0)
+    return state, train.make_train_step(task.loss_fn, tx, sched), task
+
+
+def _read_log(workdir) -> list[dict]:
+    path = pathlib.Path(workdir) / "log.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def _train_losses(workdir) -> dict[int, float]:
+    return {
+        e["step"]: e["loss"] for e in _read_log(workdir) if e.get("event") == "train"
+    }
+
+
+# ----------------------------------------------------------------------------
+# Optimizer.
+
+
+def test_decay_mask_excludes_biases_norms_embeddings():
+    params = {
+        "dense": {"kernel": jnp.ones((3, 4)), "bias": jnp.ones(4)},
+        "ln": {"scale": jnp.ones(4), "bias": jnp.ones(4)},
+        "embed": {"embedding": jnp.ones((5, 4))},
+        "experts": {"kernel": jnp.ones((2, 4, 8))},
+        "query": jnp.ones((3, 4)),
+    }
+    mask = optim.decay_mask(params)
+    assert mask["dense"] == {"kernel": True, "bias": False}
+    assert mask["ln"] == {"scale": False, "bias": False}
+    assert mask["embed"] == {"embedding": False}
+    assert mask["experts"] == {"kernel": True}
+    assert mask["query"] is False
+
+
+def test_weight_decay_only_touches_masked_leaves():
+    cfg = optim.OptimConfig(learning_rate=0.1, weight_decay=0.5, warmup_steps=0)
+    tx, _ = optim.make_optimizer(cfg, 10)
+    params = {"d": {"kernel": jnp.ones((2, 2)), "bias": jnp.ones(2)}}
+    zeros = jax.tree.map(jnp.zeros_like, params)
+    updates, _ = tx.update(zeros, tx.init(params), params)
+    assert float(jnp.abs(updates["d"]["bias"]).max()) == 0.0
+    assert float(updates["d"]["kernel"][0, 0]) < 0.0
+
+
+def test_schedule_warmup_then_cosine():
+    cfg = optim.OptimConfig(learning_rate=1e-3, end_learning_rate=1e-6)
+    sched = optim.make_schedule(cfg, 100)
+    assert optim.num_warmup_steps(cfg, 100) == 12
+    assert float(sched(0)) == 0.0
+    assert float(sched(12)) == pytest.approx(1e-3)
+    assert float(sched(6)) == pytest.approx(0.5e-3)
+    assert float(sched(100)) == pytest.approx(1e-6)
+    vals = [float(sched(s)) for s in range(12, 101)]
+    assert all(a >= b for a, b in zip(vals, vals[1:], strict=False))
+
+
+def test_grad_clip_bounds_the_update():
+    cfg = optim.OptimConfig(learning_rate=1.0, weight_decay=0.0, grad_clip=1.0)
+    tx, _ = optim.make_optimizer(cfg, 10)
+    params = {"w": jnp.zeros(3)}
+    state = tx.init(params)
+    clipped = tx.update({"w": jnp.array([300.0, 400.0, 0.0])}, state, params)
+    unclipped_cfg = dataclasses.replace(cfg, grad_clip=0.0)
+    tx2, _ = optim.make_optimizer(unclipped_cfg, 10)
+    other = tx2.update({"w": jnp.array([300.0, 400.0, 0.0])}, tx2.init(params), params)
+    # Adam normalises the first step anyway; the clipped moments are smaller.
+    mu_clip = clipped[1][1][0].mu["w"]
+    mu_raw = other[1][0][0].mu["w"]
+    assert float(jnp.linalg.norm(mu_clip)) == pytest.approx(0.1, rel=1e-5)
+    assert float(jnp.linalg.norm(mu_raw)) == pytest.approx(50.0, rel=1e-5)
+
+
+# ----------------------------------------------------------------------------
+# The train step.
+
+
+def test_train_step_decreases_loss_on_a_repeated_batch():
+    state, step_fn, task = _state_and_step()
+    batch = next(task.train_batches(0))
+    jitted = jax.jit(step_fn, donate_argnums=0)
+    losses = []
+    for _ in range(12):
+        state, metrics = jitted(state, batch)
+        losses.append(float(metrics["loss"]))
+    assert losses[-1] < 0.6 * losses[1]
+    assert int(state.step) == 12
+    assert {"loss", "mse", "l1", "grad_norm", "lr"} <= set(metrics)
+
+
+def test_train_step_jit_matches_no_jit_and_reports_lr():
+    state, step_fn, task = _state_and_step()
+    batch = next(task.train_batches(0))
+    s1, m1 = step_fn(state, batch)
+    s2, m2 = jax.jit(step_fn)(state, batch)
+    np.testing.assert_allclose(m1["loss"], m2["loss"], rtol=1e-6)
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+        s1.params,
+        s2.params,
+    )
+    # lr at step 0 of a 2-step warmup is 0; at step 1 it is half the peak.
+    assert float(m1["lr"]) == 0.0
+    _, m3 = step_fn(s1, batch)
+    assert float(m3["lr"]) == pytest.approx(0.025)
+
+
+def test_train_step_uses_fold_in_step_keys():
+    state, step_fn, task = _state_and_step()
+    batch = next(task.train_batches(0))
+    _, m_a = step_fn(state, batch)
+    _, m_b = step_fn(state.replace(step=state.step + 3), batch)
+    # Same params and batch, different step -> different noise key -> loss differs.
+    assert float(m_a["mse"]) != float(m_b["mse"])
+    assert jnp.array_equal(
+        jax.random.key_data(state.step_key()),
+        jax.random.key_data(jax.random.fold_in(state.base_key, 0)),
+    )
+
+
+def test_donation_invalidates_the_old_state():
+    state, step_fn, task = _state_and_step()
+    batch = next(task.train_batches(0))
+    kernel = state.params["dense"]["kernel"]
+    new_state, _ = jax.jit(step_fn, donate_argnums=0)(state, batch)
+    assert kernel.is_deleted()
+    assert not new_state.params["dense"]["kernel"].is_deleted()
+
+
+def test_nonfinite_loss_leaves_params_unchanged():
+    config = ToyConfig()
+    state, step_fn, task = _state_and_step(config, toy_task(config, nan_at=0))
+    batch = next(task.train_batches(0))
+    new, metrics = jax.jit(step_fn)(state, batch)
+    assert not np.isfinite(float(metrics["loss"]))
+    jax.tree.map(np.testing.assert_array_equal, new.params, state.params)
+    assert int(new.step) == 1
+
+
+# ----------------------------------------------------------------------------
+# The loop: logs, checkpoints, validation, export, resume, errors.
+
+
+def test_train_loop_logs_checkpoints_validates_and_exports(tmp_path):
+    config = ToyConfig()
+    summary = train.train(config, tmp_path, task=toy_task(config), progress=False)
+    assert summary["step"] == 12 and summary["resumed_from"] is None
+    log = _read_log(tmp_path)
+    assert [e["step"] for e in log if e["event"] == "train"] == list(range(1, 13))
+    vals = [e for e in log if e["event"] == "val"]
+    assert [e["step"] for e in vals] == [4, 8, 12]
+    assert vals[-1]["val/ade"] < vals[0]["val/ade"]
+    mngr = checkpointing.open_manager(tmp_path / "checkpoints", read_only=True)
+    # keep_last=3 of {4, 8, 12}; every one of them carries a validation metric.
+    assert checkpointing.all_steps(mngr) == [4, 8, 12]
+    assert checkpointing.best_step(mngr) == 12
+    assert checkpointing.restore_config(mngr, 12) == train.config_to_dict(config)
+    mngr.close()
+    params, cfg = checkpointing.load_policy(tmp_path / "policy")
+    assert set(params) == {"kernel", "bias"}
+    assert cfg["train"]["batch_size"] == 8
+    assert json.loads((tmp_path / "config.json").read_text())["name"] == "toy"
+    assert 0.0 <= summary["input_share"] < 1.0 and summary["samples_per_s"] > 0
+
+
+def test_resume_continues_exactly(tmp_path):
+    config = ToyConfig()
+    full, part = tmp_path / "full", tmp_path / "part"
+    train.train(config, full, task=toy_task(config), progress=False)
+    first = train.train(
+        config, part, task=toy_task(config), progress=False, stop_after=6
+    )
+    assert first["step"] == 6
+    summary = train.train(config, part, task=toy_task(config), progress=False)
+    assert summary["resumed_from"] == 6 and summary["step"] == 12
+    log = _read_log(part)
+    assert [e["event"] for e in log].count("resume") == 1
+    a, b = _train_losses(full), _train_losses(part)
+    assert sorted(b) == list(range(1, 13))
+    assert a == b
+    # A finished run resumes to a no-op.
+    again = train.train(config, part, task=toy_task(config), progress=False)
+    assert again["step"] == 12 and again["resumed_from"] == 12
+
+
+def test_config_mismatch_with_checkpoint_is_an_error(tmp_path):
+    config = ToyConfig()
+    short = dataclasses.replace(
+        config, train=dataclasses.replace(config.train, num_steps=4)
+    )
+    train.train(short, tmp_path, task=toy_task(short), progress=False)
+    other = dataclasses.replace(short, model=ToyModel(width=5))
+    with pytest.raises(train.TrainingError, match=r"model\.width: checkpoint 4"):
+        train.train(other, tmp_path, task=toy_task(other), progress=False)
+    # train/optim changes are allowed (and noted in the log).
+    longer = dataclasses.replace(
+        config, optim=dataclasses.replace(config.optim, learning_rate=0.01)
+    )
+    train.train(longer, tmp_path, task=toy_task(longer), progress=False)
+    notes = [e for e in _read_log(tmp_path) if e["event"] == "resume"][0]["changes"]
+    assert any(n.startswith("optim.learning_rate") for n in notes)
+
+
+def test_nan_loss_stops_names_the_term_and_dumps(tmp_path):
+    config = ToyConfig()
+    with pytest.raises(train.NonFiniteLossError, match="mse") as info:
+        train.train(config, tmp_path, task=toy_task(config, nan_at=5), progress=False)
+    assert "step 5" in str(info.value)
+    dump = np.load(tmp_path / "nan_dump_step5.npz")
+    assert "params['dense']['kernel']" in dump.files
+    assert "batch['x']" in dump.files
+    assert not np.isfinite(dump["metrics/mse"])
+    assert "l1" not in str(info.value).split(":")[1].split("(")[0]
+
+
+def test_batch_must_divide_by_devices(tmp_path):
+    config = ToyConfig()
+    bad = dataclasses.replace(
+        config, train=dataclasses.replace(config.train, batch_size=3)
+    )
+    if jax.device_count() == 1:
+        pytest.skip("needs several devices")
+    with pytest.raises(train.TrainingError, match="divisible"):
+        train.train(bad, tmp_path, task=toy_task(bad), progress=False)
+
+
+def test_train_config_validation():
+    with pytest.raises(ValueError, match="data_source"):
+        train.TrainConfig(data_source="tfds")
+    with pytest.raises(ValueError, match="data_path"):
+        train.TrainConfig(data_source="womd")
+    with pytest.raises(ValueError, match="batch_size"):
+        train.TrainConfig(batch_size=0)
+
+
+# ----------------------------------------------------------------------------
+# Subprocess children (multi-device and kill-and-resume).
+
+
+def _child_env(**extra) -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    env["JAX_PLATFORMS"] = "cpu"
+    env.update(extra)
+    return env
+
+
+def _child_devices(out: str) -> None:
+    """Loss and gradients of one global batch on 1 device and on 2 devices."""
+    assert jax.device_count() == 2, jax.devices()
+    config = ToyConfig()
+    results = {}
+    for n in (1, 2):
+        state, step_fn, task = _state_and_step(config)
+        batch = next(task.train_batches(0))
+        mesh = train.make_mesh(n)
+        state = jax.device_put(state, train.replicated(mesh))
+        jitted = train.jit_train_step(step_fn, mesh)
+        sharded = train.shard_batch(batch, mesh)
+        assert len(sharded["x"].sharding.device_set) == n
+        losses = []
+        for _ in range(3):
+            state, m = jitted(state, sharded)
+            losses.append(float(m["loss"]))
+        results[n] = {
+            "losses": losses,
+            "kernel": np.asarray(state.params["dense"]["kernel"]).tolist(),
+        }
+    pathlib.Path(out).write_text(json.dumps(results))
+
+
+def _child_train(workdir: str, sleep: str) -> None:
+    config = ToyConfig()
+    config = dataclasses.replace(
+        config,
+        train=dataclasses.replace(
+            config.train, num_steps=40, ckpt_every=5, eval_every=0
+        ),
+    )
+    train.train(
+        config, workdir, task=toy_task(config, sleep=float(sleep)), progress=False
+    )
+
+
+def test_two_fake_devices_match_one_device(tmp_path):
+    out = tmp_path / "out.json"
+    env = _child_env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    subprocess.run(
+        [sys.executable, str(THIS), "devices", str(out)],
+        env=env,
+        cwd=ROOT,
+        check=True,
+        timeout=120,
+    )
+    res = json.loads(out.read_text())
+    np.testing.assert_allclose(res["1"]["losses"], res["2"]["losses"], rtol=1e-5)
+    np.testing.assert_allclose(
+        res["1"]["kernel"], res["2"]["kernel"], rtol=1e-5, atol=1e-7
+    )
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
+    env = _child_env()
+    full, killed = tmp_path / "full", tmp_path / "killed"
+    ref = subprocess.Popen(
+        [sys.executable, str(THIS), "train", str(full), "0"], env=env, cwd=ROOT
+    )
+    proc = subprocess.Popen(
+        [sys.executable, str(THIS), "train", str(killed), "0.1"], env=env, cwd=ROOT
+    )
+    log = killed / "log.jsonl"
+    deadline = time.time() + 90
+    while time.time() < deadline:
+        steps = [e["step"] for e in _safe_log(log) if e.get("event") == "train"]
+        if steps and max(steps) >= 13:
+            break
+        time.sleep(0.05)
+    else:
+        proc.kill()
+        pytest.fail("the training child never reached step 13")
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    ckpts = checkpointing.open_manager(killed / "checkpoints", read_only=True)
+    last = checkpointing.latest_step(ckpts)
+    ckpts.close()
+    assert last is not None and last >= 10  # nothing lost beyond the last checkpoint
+    subprocess.run(
+        [sys.executable, str(THIS), "train", str(killed), "0"],
+        env=env,
+        cwd=ROOT,
+        check=True,
+        timeout=120,
+    )
+    assert ref.wait(timeout=120) == 0
+    a, b = _train_losses(full), _train_losses(killed)
+    assert sorted(a) == sorted(b) == list(range(1, 41))
+    resume = [e for e in _read_log(killed) if e["event"] == "resume"]
+    assert resume and resume[0]["step"] == last
+    for step in range(1, 41):
+        assert a[step] == b[step], (step, a[step], b[step])
+
+
+def _safe_log(path: pathlib.Path) -> list[dict]:
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass
+    return out
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    if sys.argv[1] == "devices":
+        _child_devices(sys.argv[2])
+    elif sys.argv[1] == "train":
+        _child_train(sys.argv[2], sys.argv[3])
