@@ -1,0 +1,424 @@
+"""Frozen experiment configuration: model, features, losses, optimiser, training.
+
+Configs are code: `configs/{paper,cpu,tiny}.py` each define `get_config()`
+returning an `ExperimentConfig`. They round-trip through JSON (`to_dict` /
+`from_dict`, saved with every checkpoint) and accept dotted overrides
+(`override(cfg, ["model.num_experts=8"])`, the CLI's `--set`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+import runpy
+import typing
+from collections.abc import Sequence
+from typing import Any, Union
+
+DPE_TARGETS = ("agents", "map", "both")
+ROUTERS = ("scene_aware", "mlp")
+HISTORY_ENCODERS = ("conv",)
+
+
+@dataclasses.dataclass(frozen=True)
+class FeatureConfig:
+    """Static caps and geometry of the model inputs (all features are padded).
+
+    Attributes:
+      num_agents: neighbour agent slots N_a (the AV is not counted).
+      num_history: history frames per agent, incl. the current one (WOMD: 11).
+      num_future: future steps of targets and plans (WOMD: 80).
+      num_polylines: map polyline slots M (the M nearest pieces are kept).
+      points_per_polyline: points per map polyline piece P.
+      max_map_pieces: host/once-per-scenario cap on polyline pieces before the
+        nearest-M selection (`features.prepare_map_polylines`).
+      num_ref_lines: reference-line slots R fed to the decoder.
+      ref_points: points per reference line Q after resampling.
+      ref_spacing: resampling step along a reference line [m].
+      ref_max_offset: a reference line further than this from the AV is invalid.
+      radius: agents and map pieces beyond this distance are dropped [m].
+      stored_ref_lines: lines kept by `reference_lines.build_reference_lines`.
+      stored_ref_points: points per stored line (1 m apart).
+      ref_build_length: DFS path length target when building lines [m].
+      ref_min_length: shortest accepted DFS path (unless none is longer) [m].
+      ref_back_margin: stored lines start this far behind the AV [m].
+      lane_connect_tol: successor if first/last points are this close [m].
+      lane_connect_heading: max heading change at a lane connection [rad].
+      lane_start_radius: the AV "is on" lanes within this distance [m].
+      lane_start_heading: ... and heading difference [rad].
+      include_bike_lanes: bike lanes (type 3) join the lane graph.
+    """
+
+    num_agents: int = 48
+    num_history: int = 11
+    num_future: int = 80
+    num_polylines: int = 128
+    points_per_polyline: int = 20
+    max_map_pieces: int = 1536
+    num_ref_lines: int = 4
+    ref_points: int = 120
+    ref_spacing: float = 1.0
+    ref_max_offset: float = 15.0
+    radius: float = 120.0
+    stored_ref_lines: int = 8
+    stored_ref_points: int = 400
+    ref_build_length: float = 380.0
+    ref_min_length: float = 120.0
+    ref_back_margin: float = 10.0
+    lane_connect_tol: float = 1.0
+    lane_connect_heading: float = 1.0
+    lane_start_radius: float = 3.0
+    lane_start_heading: float = 1.0
+    include_bike_lanes: bool = False
+
+    def __post_init__(self):
+        for name in (
+            "num_agents",
+            "num_history",
+            "num_future",
+            "num_polylines",
+            "points_per_polyline",
+            "max_map_pieces",
+            "num_ref_lines",
+            "ref_points",
+            "stored_ref_lines",
+            "stored_ref_points",
+        ):
+            _check_positive_int(self, name)
+        if self.points_per_polyline < 2:
+            raise ValueError("FeatureConfig.points_per_polyline must be >= 2")
+        if self.max_map_pieces < self.num_polylines:
+            raise ValueError(
+                f"FeatureConfig.max_map_pieces ({self.max_map_pieces}) must be >= "
+                f"num_polylines ({self.num_polylines})"
+            )
+        if self.ref_spacing <= 0 or self.radius <= 0:
+            raise ValueError("FeatureConfig.ref_spacing and radius must be > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Sizes and ablation switches of the CarPLAN model.
+
+    Attributes:
+      dim: model width D.
+      num_heads: attention heads (encoder and decoder).
+      encoder_layers: scene transformer depth.
+      decoder_layers: decoder depth L_dec (layer 0 always has a dense FFN).
+      num_modes: longitudinal modes K per reference line.
+      num_future: future steps of every trajectory (WOMD: 80).
+      ffn_ratio: hidden/D of the encoder MLPs and the ReLU FFNs.
+      drop_path: max drop-path rate (encoder, linearly increasing per layer).
+      dropout: decoder attention / residual / FFN dropout.
+      state_dropout: probability to key-mask each of the AV's v, a, yaw-rate
+        tokens in training (PLUTO's state dropout).
+      fourier_bands: frequencies of the Fourier positional embedding.
+      history_encoder: agent-history encoder ('conv': temporal conv net).
+      use_dpe: train with the DispHead (displacement-aware predictive encoding).
+      dpe_target: which elements the DispHead predicts: 'agents', 'map', 'both'.
+      use_sse: scene-specific experts (MoE FFN) in decoder layers 1..L-1.
+      router: 'scene_aware' (own SA + CA block, paper eq. 1) or 'mlp' (a linear
+        gate on the layer's features, the "SSE without SAR" ablation).
+      num_experts: routed experts N.
+      top_k: routed experts per token (int, or 'all').
+      num_shared_experts: shared experts N_s (0 switches them off).
+      expert_hidden: hidden width of one SwiGLU expert.
+      dense_swiglu_hidden: hidden width of layer 0's SwiGLU FFN (with SSE).
+      norm_topk: renormalise the top-K router weights to sum to 1.
+      use_aux_prediction: train PLUTO's auxiliary agent-prediction head.
+      disp_scale: DispHead regresses displacement / disp_scale [m].
+    """
+
+    dim: int = 128
+    num_heads: int = 4
+    encoder_layers: int = 4
+    decoder_layers: int = 4
+    num_modes: int = 12
+    num_future: int = 80
+    ffn_ratio: int = 4
+    drop_path: float = 0.2
+    dropout: float = 0.1
+    state_dropout: float = 0.75
+    fourier_bands: int = 64
+    history_encoder: str = "conv"
+    use_dpe: bool = True
+    dpe_target: str = "both"
+    use_sse: bool = True
+    router: str = "scene_aware"
+    num_experts: int = 16
+    top_k: Union[int, str] = 2  # noqa: UP007 (dataclass field type used by override)
+    num_shared_experts: int = 2
+    expert_hidden: int = 80
+    dense_swiglu_hidden: int = 128
+    norm_topk: bool = True
+    use_aux_prediction: bool = False
+    disp_scale: float = 1.0
+
+    def __post_init__(self):
+        for name in (
+            "dim",
+            "num_heads",
+            "encoder_layers",
+            "decoder_layers",
+            "num_modes",
+            "num_future",
+            "ffn_ratio",
+            "num_experts",
+            "expert_hidden",
+            "dense_swiglu_hidden",
+            "fourier_bands",
+        ):
+            _check_positive_int(self, name)
+        if self.dim % self.num_heads:
+            raise ValueError(
+                f"ModelConfig.dim ({self.dim}) must be divisible by num_heads "
+                f"({self.num_heads})"
+            )
+        if self.dpe_target not in DPE_TARGETS:
+            raise ValueError(
+                f"ModelConfig.dpe_target={self.dpe_target!r} not in {DPE_TARGETS}"
+            )
+        if self.router not in ROUTERS:
+            raise ValueError(f"ModelConfig.router={self.router!r} not in {ROUTERS}")
+        if self.history_encoder not in HISTORY_ENCODERS:
+            raise ValueError(
+                f"ModelConfig.history_encoder={self.history_encoder!r} not in "
+                f"{HISTORY_ENCODERS}"
+            )
+        if self.top_k != "all":
+            if not isinstance(self.top_k, int) or isinstance(self.top_k, bool):
+                raise ValueError(
+                    f"ModelConfig.top_k must be an int or 'all', got {self.top_k!r}"
+                )
+            if not 1 <= self.top_k <= self.num_experts:
+                raise ValueError(
+                    f"ModelConfig.top_k={self.top_k} must be in [1, num_experts="
+                    f"{self.num_experts}]"
+                )
+        if self.num_shared_experts < 0:
+            raise ValueError("ModelConfig.num_shared_experts must be >= 0")
+        for name in ("drop_path", "dropout", "state_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"ModelConfig.{name} must be in [0, 1)")
+
+    @property
+    def num_routed_active(self) -> int:
+        """K as an int (`'all'` -> num_experts)."""
+        return self.num_experts if self.top_k == "all" else int(self.top_k)
+
+    @property
+    def num_moe_layers(self) -> int:
+        """Decoder layers with an MoE FFN (0 without SSE)."""
+        return self.decoder_layers - 1 if self.use_sse else 0
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Loss weights. L_total = reg + cls + disp + bal (+ ref_free, pred).
+
+    Attributes:
+      w_reg: smooth-L1 regression of the target mode.
+      w_cls: cross-entropy over the mode scores.
+      w_ref_free: smooth-L1 of the fallback (reference-free) trajectory.
+      w_disp: DispHead displacement loss (used when model.use_dpe).
+      bal_alpha: coefficient of the DeepSeekMoE balance loss (per MoE layer,
+        summed; CarPLAN's code: 0.001 x 2).
+      w_pred: auxiliary agent prediction (used when model.use_aux_prediction).
+      smooth_l1_beta: transition point of every smooth-L1.
+    """
+
+    w_reg: float = 1.0
+    w_cls: float = 1.0
+    w_ref_free: float = 1.0
+    w_disp: float = 1.0
+    bal_alpha: float = 0.002
+    w_pred: float = 1.0
+    smooth_l1_beta: float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """Optimiser (placeholder, extended by the training code).
+
+    Attributes:
+      learning_rate: peak AdamW learning rate.
+      weight_decay: AdamW weight decay (kernels only).
+      warmup_steps: linear warm-up steps.
+      grad_clip: global-norm clip.
+    """
+
+    learning_rate: float = 1e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 1000
+    grad_clip: float = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Training loop (placeholder, extended by the training code).
+
+    Attributes:
+      batch_size: samples per step.
+      num_steps: optimisation steps.
+      seed: base PRNG seed.
+      log_every: steps between metric logs.
+    """
+
+    batch_size: int = 32
+    num_steps: int = 100_000
+    seed: int = 0
+    log_every: int = 100
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything one run needs; saved as JSON beside each checkpoint."""
+
+    name: str = "paper"
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
+    loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def __post_init__(self):
+        if self.model.num_future != self.features.num_future:
+            raise ValueError(
+                f"model.num_future ({self.model.num_future}) != features.num_future "
+                f"({self.features.num_future})"
+            )
+
+
+def _check_positive_int(cfg: Any, name: str) -> None:
+    value = getattr(cfg, name)
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(
+            f"{type(cfg).__name__}.{name} must be a positive int, got {value!r}"
+        )
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A JSON-serialisable nested dict of a config dataclass."""
+    return dataclasses.asdict(cfg)
+
+
+def to_json(cfg: Any) -> str:
+    """`to_dict` as indented JSON."""
+    return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
+
+
+def from_dict(data: dict[str, Any], cls: type = ExperimentConfig) -> Any:
+    """Inverse of `to_dict`; raises ValueError on unknown keys.
+
+    Missing keys keep their defaults, so configs saved by older code still load.
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__} expects a dict, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(
+            f"unknown {cls.__name__} keys {unknown}; valid keys: {sorted(names)}"
+        )
+    kwargs = {}
+    for key, value in data.items():
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint):
+            kwargs[key] = from_dict(value, hint)
+        else:
+            kwargs[key] = tuple(value) if isinstance(value, list) else value
+    return cls(**kwargs)
+
+
+def from_json(text: str) -> ExperimentConfig:
+    """Parses `to_json` output."""
+    return from_dict(json.loads(text))
+
+
+def _parse_value(raw: str, current: Any, where: str) -> Any:
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"{where} expects true/false, got {raw!r}")
+        return value
+    if isinstance(current, float) and isinstance(value, int):
+        return float(value)
+    if isinstance(current, str) and not isinstance(value, str):
+        return raw
+    return value
+
+
+def override(cfg: Any, overrides: Sequence[str]) -> Any:
+    """Applies dotted `key=value` overrides, e.g. `["model.num_experts=8"]`.
+
+    Values are parsed as JSON (`8`, `0.5`, `true`, `"x"`), falling back to the raw
+    string (`model.top_k=all`). Raises ValueError on unknown keys or bad values;
+    the resulting config is re-validated.
+    """
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        key, raw = item.split("=", 1)
+        parts = key.strip().split(".")
+        cfg = _override_one(cfg, parts, raw.strip(), key.strip())
+    return cfg
+
+
+def _override_one(cfg: Any, parts: list[str], raw: str, full_key: str) -> Any:
+    names = [f.name for f in dataclasses.fields(cfg)]
+    head = parts[0]
+    if head not in names:
+        raise ValueError(
+            f"unknown config key {full_key!r}: {type(cfg).__name__} has no field "
+            f"{head!r} (valid: {names})"
+        )
+    current = getattr(cfg, head)
+    if len(parts) > 1:
+        if not dataclasses.is_dataclass(current):
+            raise ValueError(f"unknown config key {full_key!r}: {head!r} is a leaf")
+        return dataclasses.replace(
+            cfg, **{head: _override_one(current, parts[1:], raw, full_key)}
+        )
+    if dataclasses.is_dataclass(current):
+        raise ValueError(f"config key {full_key!r} names a section, not a value")
+    return dataclasses.replace(cfg, **{head: _parse_value(raw, current, full_key)})
+
+
+PRESETS = ("paper", "cpu", "tiny")
+
+
+def load_config(
+    name_or_path: str = "paper", overrides: Sequence[str] = ()
+) -> ExperimentConfig:
+    """Loads a preset name ('paper', 'cpu', 'tiny'), a `.py` file defining
+    `get_config()`, or a `.json` file written by `to_json`; then applies
+    `overrides`.
+    """
+    if name_or_path in PRESETS:
+        if name_or_path == "paper":
+            from configs import paper as module
+        elif name_or_path == "cpu":
+            from configs import cpu as module
+        else:
+            from configs import tiny as module
+        cfg = module.get_config()
+    else:
+        path = pathlib.Path(name_or_path)
+        if not path.exists():
+            raise ValueError(
+                f"config {name_or_path!r} is neither a preset {PRESETS} nor a file"
+            )
+        if path.suffix == ".json":
+            cfg = from_json(path.read_text())
+        elif path.suffix == ".py":
+            cfg = runpy.run_path(str(path))["get_config"]()
+        else:
+            raise ValueError(f"config file {path} must be .py or .json")
+    if not isinstance(cfg, ExperimentConfig):
+        raise ValueError(f"config {name_or_path!r} is not an ExperimentConfig")
+    return override(cfg, overrides)

@@ -1,0 +1,1 @@
+"""Linen modules of CarPLAN: layers, encoder, moe, decoder, disp_head, carplan."""

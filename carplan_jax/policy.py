@@ -1,0 +1,183 @@
+"""THE embedding boundary: pure functions over plain pytrees (no Flax objects).
+
+  params = init(key, config)                      # policy params (encoder+decoder)
+  out = plan(params, features, config)            # PlannerOutput (pytree struct)
+  traj = select(out)                              # (..., T, 5) x, y, yaw, vx, vy
+  traj = policy(params, state, reference_lines, config)  # state -> AV-frame plan
+
+All work under `jax.jit`, `jax.vmap`, `jax.grad` and inside `lax.scan`; `config`
+is a frozen (hashable) dataclass, so close over it or mark it static. `features`
+and `state` may carry any leading batch dims. The training-only DispHead and
+auxiliary predictor are not in the policy params (`init_train` adds them).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from carplan_jax import features as _features
+from carplan_jax import types
+from carplan_jax.config import ExperimentConfig, ModelConfig
+from carplan_jax.model import carplan as _carplan
+from carplan_jax.model import disp_head as _disp_head
+from waymax_lite import datatypes, geometry
+
+Params = types.Params
+
+
+def _model_config(config: ExperimentConfig | ModelConfig) -> ModelConfig:
+    return config.model if isinstance(config, ExperimentConfig) else config
+
+
+def _net(config: ExperimentConfig | ModelConfig) -> _carplan.CarPlanNet:
+    return _carplan.CarPlanNet(_model_config(config))
+
+
+def _vmap_leading(fn, nbatch: int):
+    for _ in range(nbatch):
+        fn = jax.vmap(fn)
+    return fn
+
+
+def init(key: jax.Array, config: ExperimentConfig) -> Params:
+    """Policy params (scene encoder, decoder, fallback head) for `config`."""
+    dummy = _features.dummy_features(config.features)
+    return _net(config).init({"params": key}, dummy, True)["params"]
+
+
+def init_train(key: jax.Array, config: ExperimentConfig) -> dict[str, Params]:
+    """Training params: `{'policy', 'disp_head', 'predictor'}`.
+
+    `disp_head` is `{}` unless `model.use_dpe`; `predictor` is `{}` unless
+    `model.use_aux_prediction`. Only `params['policy']` is needed to plan.
+    """
+    k_pol, k_disp, k_pred = jax.random.split(key, 3)
+    cfg = config.model
+    fc = config.features
+    out: dict[str, Params] = {"policy": init(k_pol, config)}
+    n_tok = 1 + fc.num_agents + fc.num_polylines
+    scene = jnp.zeros((n_tok, cfg.dim))
+    out["disp_head"] = (
+        _disp_head.DispHead(cfg.dim, cfg.num_future).init(k_disp, scene)["params"]
+        if cfg.use_dpe
+        else {}
+    )
+    out["predictor"] = (
+        _disp_head.AgentPredictor(cfg.dim, cfg.num_future).init(
+            k_pred, scene[1 : 1 + fc.num_agents]
+        )["params"]
+        if cfg.use_aux_prediction
+        else {}
+    )
+    return out
+
+
+def apply_net(
+    params: Params,
+    features: types.Features,
+    config: ExperimentConfig | ModelConfig,
+    *,
+    rng: jax.Array | None = None,
+    deterministic: bool = True,
+) -> tuple[types.PlannerOutput, types.TrainExtras]:
+    """Runs the policy network on features with any leading batch dims.
+
+    Args:
+      params: policy params.
+      features: `types.Features` with leading dims `(...)`.
+      config: the experiment (or model) config.
+      rng: dropout key, required when `deterministic=False` (split per sample).
+      deterministic: False in training (dropout, drop path, state dropout).
+
+    Returns:
+      `(PlannerOutput, TrainExtras)` with leading dims `(...)`.
+    """
+    net = _net(config)
+    batch = features.batch_shape
+    if not deterministic and rng is None:
+        raise ValueError("apply_net(deterministic=False) needs an rng")
+
+    def one(f, key):
+        rngs = None if deterministic else {"dropout": key}
+        return net.apply({"params": params}, f, deterministic, rngs=rngs)
+
+    if deterministic:
+        return _vmap_leading(lambda f: one(f, None), len(batch))(features)
+    n = 1
+    for s in batch:
+        n *= s
+    keys = jax.random.split(rng, max(n, 1)).reshape(batch + rng.shape)
+    return _vmap_leading(one, len(batch))(features, keys)
+
+
+def plan(
+    params: Params, features: types.Features, config: ExperimentConfig | ModelConfig
+) -> types.PlannerOutput:
+    """Candidate plans and scores (inference mode) for features `(...)`."""
+    return apply_net(params, features, config)[0]
+
+
+def select(output: types.PlannerOutput) -> jax.Array:
+    """The plan to execute: the best-scored valid candidate, else the fallback.
+
+    Returns:
+      `(..., T, 5)` (x, y, yaw, vel_x, vel_y) in the AV frame.
+    """
+    r, k = output.logits.shape[-2:]
+    flat = output.logits.reshape(output.logits.shape[:-2] + (r * k,))
+    best = jnp.argmax(flat, -1)
+    trajs = output.trajectories.reshape(
+        output.trajectories.shape[:-4] + (r * k,) + output.trajectories.shape[-2:]
+    )
+    chosen = jnp.take_along_axis(trajs, best[..., None, None, None], -3)[..., 0, :, :]
+    return jnp.where(output.has_reference[..., None, None], chosen, output.ref_free)
+
+
+def to_global(trajectory: jax.Array, state: datatypes.SimulatorState) -> jax.Array:
+    """AV-frame `(..., T, 5)` plans -> global frame at the state's current step."""
+
+    def one(traj, st):
+        sdc = st.object_metadata.sdc_index
+        t = st.timestep
+        tr = st.sim_trajectory
+        origin = jnp.stack([tr.x[sdc, t], tr.y[sdc, t]])
+        yaw = tr.yaw[sdc, t]
+        xy = geometry.from_frame(traj[..., :2], origin, yaw)
+        vel = geometry.rotate(traj[..., 3:5], yaw)
+        head = geometry.wrap_angle(traj[..., 2] + yaw)
+        return jnp.concatenate([xy, head[..., None], vel], -1)
+
+    return _vmap_leading(one, len(state.shape))(trajectory, state)
+
+
+def policy(
+    params: Params,
+    state: datatypes.SimulatorState,
+    reference_lines: datatypes.Paths,
+    config: ExperimentConfig,
+    *,
+    map_polylines: Any = None,
+) -> jax.Array:
+    """State -> the selected plan `(..., T, 5)` in the AV frame at `state.timestep`.
+
+    Args:
+      params: policy params from `init` (or training's `params['policy']`).
+      state: a `SimulatorState` with leading dims `(...)`.
+      reference_lines: `(..., P, Q)` lines from `reference_lines.build_reference_lines`.
+      config: the experiment config.
+      map_polylines: optional `features.prepare_map_polylines(state, ...)` (with the
+        same leading dims), precomputed once per scenario to save time per step.
+    """
+
+    def feats(st, rl, mp):
+        return _features.build_features(st, rl, config.features, map_polylines=mp)
+
+    nb = len(state.shape)
+    if map_polylines is None:
+        f = _vmap_leading(lambda s, r: feats(s, r, None), nb)(state, reference_lines)
+    else:
+        f = _vmap_leading(feats, nb)(state, reference_lines, map_polylines)
+    return select(plan(params, f, config))

@@ -1,0 +1,228 @@
+"""Reference lines (the decoder's lateral queries, the paper's L_g), host side.
+
+Built once per scenario with numpy (ARCHITECTURE decision 6):
+1. If the state has valid `sdc_paths` (WOMD v1.3.1), those are the candidates.
+2. Otherwise a lane graph is built from lane-centre samples (types 1, 2, and 3 if
+   `include_bike_lanes`), grouped into lanes by contiguous equal id; lane j
+   succeeds lane i when j's first point lies within `lane_connect_tol` of i's last
+   point and the heading change is below `lane_connect_heading`. Start lanes are
+   those within `lane_start_radius` of the AV at the current step with a heading
+   difference below `lane_start_heading` (minus lanes that succeed another start
+   lane); a depth-first search follows successors until `ref_build_length`
+   metres ahead of the AV. Paths shorter than `ref_min_length` are dropped unless
+   no path is that long.
+3. The candidate the logged AV future follows best (smallest mean distance) is
+   marked on-route; lines are sorted on-route first, then by that distance, and
+   resampled at 1 m into a fixed `(stored_ref_lines, stored_ref_points)` `Paths`,
+   starting `ref_back_margin` behind the AV.
+A scene with no candidate gives an all-invalid `Paths`; the model then plans with
+its fallback head. `features.build_features` crops and resamples these per step.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from carplan_jax.config import FeatureConfig
+from waymax_lite import datatypes
+
+_MAX_PATHS = 64
+_MAX_DEPTH = 40
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _arc(xy: np.ndarray) -> np.ndarray:
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=-1)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def _project(xy: np.ndarray, p: np.ndarray) -> tuple[float, float, float]:
+    """(distance, arc length, segment heading) of point p's projection on xy."""
+    if len(xy) == 1:
+        return float(np.linalg.norm(xy[0] - p)), 0.0, 0.0
+    a, b = xy[:-1], xy[1:]
+    ab = b - a
+    ll = np.maximum(np.sum(ab**2, -1), 1e-12)
+    u = np.clip(np.sum((p - a) * ab, -1) / ll, 0.0, 1.0)
+    proj = a + u[:, None] * ab
+    d = np.linalg.norm(proj - p, axis=-1)
+    i = int(np.argmin(d))
+    arc = _arc(xy)
+    head = float(np.arctan2(ab[i, 1], ab[i, 0]))
+    return float(d[i]), float(arc[i] + u[i] * np.sqrt(ll[i])), head
+
+
+def _lanes(rg, include_bike: bool) -> list[tuple[int, np.ndarray]]:
+    lane_types = (1, 2, 3) if include_bike else (1, 2)
+    ok = rg["valid"] & np.isin(rg["types"], lane_types)
+    lanes = []
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return lanes
+    ids = rg["ids"][idx]
+    # Break runs where the id changes or the index is not contiguous.
+    brk = np.flatnonzero((np.diff(ids) != 0) | (np.diff(idx) != 1)) + 1
+    for run in np.split(np.arange(idx.size), brk):
+        pts = np.stack([rg["x"][idx[run]], rg["y"][idx[run]]], -1).astype(np.float64)
+        if len(pts) >= 2 and _arc(pts)[-1] > 0.5:
+            lanes.append((int(ids[run[0]]), pts))
+    return lanes
+
+
+def _successors(lanes, tol: float, max_turn: float) -> list[list[int]]:
+    if not lanes:
+        return []
+    first = np.stack([p[0] for _, p in lanes])
+    last = np.stack([p[-1] for _, p in lanes])
+    h_start = np.array([np.arctan2(*(p[1] - p[0])[::-1]) for _, p in lanes])
+    h_end = np.array([np.arctan2(*(p[-1] - p[-2])[::-1]) for _, p in lanes])
+    dist = np.linalg.norm(last[:, None] - first[None], axis=-1)
+    turn = np.abs(_wrap(h_start[None] - h_end[:, None]))
+    conn = (dist < tol) & (turn < max_turn)
+    np.fill_diagonal(conn, False)
+    return [list(np.flatnonzero(row)) for row in conn]
+
+
+def _lane_graph_paths(
+    rg, av_xy: np.ndarray, av_yaw: float, cfg: FeatureConfig
+) -> list[np.ndarray]:
+    lanes = _lanes(rg, cfg.include_bike_lanes)
+    if not lanes:
+        return []
+    succ = _successors(lanes, cfg.lane_connect_tol, cfg.lane_connect_heading)
+    proj = [_project(p, av_xy) for _, p in lanes]
+    starts = []
+    for radius in (cfg.lane_start_radius, 2 * cfg.lane_start_radius):
+        starts = [
+            i
+            for i, (d, _, h) in enumerate(proj)
+            if d <= radius and abs(_wrap(h - av_yaw)) < cfg.lane_start_heading
+        ]
+        if starts:
+            break
+    start_set = set(starts)
+    starts = [
+        i for i in starts if not any(i in succ[j] for j in start_set if j != i)
+    ] or starts
+    paths: list[np.ndarray] = []
+    for i in starts:
+        _, s_av, _ = proj[i]
+        first = lanes[i][1]
+        arc = _arc(first)
+        keep = arc >= s_av - cfg.ref_back_margin
+        head = first[keep]
+        ahead0 = arc[-1] - s_av
+        stack = [(i, [head], ahead0, 0)]
+        while stack and len(paths) < _MAX_PATHS:
+            lane, pieces, ahead, depth = stack.pop()
+            nxt = succ[lane] if ahead < cfg.ref_build_length else []
+            if not nxt or depth >= _MAX_DEPTH:
+                paths.append(np.concatenate(pieces, 0))
+                continue
+            for j in nxt:
+                pts = lanes[j][1]
+                stack.append((j, pieces + [pts[1:]], ahead + _arc(pts)[-1], depth + 1))
+    # Keep paths long enough ahead of the AV (unless none is).
+    ahead_len = [
+        (_arc(p)[-1] - min(cfg.ref_back_margin, _project(p, av_xy)[1])) for p in paths
+    ]
+    long_enough = [
+        p for p, a in zip(paths, ahead_len, strict=True) if a >= cfg.ref_min_length
+    ]
+    return long_enough or paths
+
+
+def _resample(xy: np.ndarray, spacing: float, num: int) -> np.ndarray:
+    arc = _arc(xy)
+    s = np.arange(num) * spacing
+    s = s[s <= arc[-1] + 1e-6]
+    keep = np.concatenate([[True], np.diff(arc) > 1e-9])
+    x = np.interp(s, arc[keep], xy[keep, 0])
+    y = np.interp(s, arc[keep], xy[keep, 1])
+    return np.stack([x, y], -1)
+
+
+def _follow_error(xy: np.ndarray, future: np.ndarray) -> float:
+    if len(future) == 0:
+        return 0.0
+    d = np.linalg.norm(future[:, None] - xy[None], axis=-1).min(-1)
+    return float(d.mean())
+
+
+def build_reference_lines(
+    state: datatypes.SimulatorState, config: FeatureConfig
+) -> datatypes.Paths:
+    """Reference lines of one unbatched state (host side, numpy; not jittable).
+
+    Args:
+      state: an unbatched `SimulatorState` (its current step is the start).
+      config: feature caps and lane-graph parameters.
+
+    Returns:
+      `Paths` of shape `(stored_ref_lines, stored_ref_points)`, global frame,
+      1 m spacing; `on_route` marks the line the logged AV future follows best;
+      all invalid when the scene has none.
+    """
+    st = jax.tree.map(np.asarray, state)
+    t = int(st.timestep)
+    sdc = int(np.argmax(st.object_metadata.is_sdc))
+    log = st.log_trajectory
+    av_xy = np.array([log.x[sdc, t], log.y[sdc, t]], np.float64)
+    av_yaw = float(log.yaw[sdc, t])
+    fut_ok = log.valid[sdc, t + 1 :]
+    future = np.stack([log.x[sdc, t + 1 :], log.y[sdc, t + 1 :]], -1)[fut_ok]
+
+    candidates: list[np.ndarray] = []
+    flagged: list[bool] = []
+    paths = st.sdc_paths
+    if paths.valid.any():
+        for p in range(paths.valid.shape[0]):
+            ok = paths.valid[p]
+            if ok.sum() >= 2:
+                xy = np.stack([paths.x[p][ok], paths.y[p][ok]], -1).astype(np.float64)
+                _, s_av, _ = _project(xy, av_xy)
+                arc = _arc(xy)
+                candidates.append(xy[arc >= s_av - config.ref_back_margin])
+                flagged.append(bool(paths.on_route[p, 0]))
+    else:
+        rg = {
+            "x": st.roadgraph_points.x,
+            "y": st.roadgraph_points.y,
+            "types": st.roadgraph_points.types,
+            "ids": st.roadgraph_points.ids,
+            "valid": st.roadgraph_points.valid,
+        }
+        candidates = _lane_graph_paths(rg, av_xy, av_yaw, config)
+        flagged = [False] * len(candidates)
+
+    num_l, num_q = config.stored_ref_lines, config.stored_ref_points
+    out = {
+        "x": np.full((num_l, num_q), -1.0, np.float32),
+        "y": np.full((num_l, num_q), -1.0, np.float32),
+        "z": np.full((num_l, num_q), -1.0, np.float32),
+        "ids": np.full((num_l, num_q), -1, np.int32),
+        "valid": np.zeros((num_l, num_q), bool),
+        "arc_length": np.full((num_l, num_q), -1.0, np.float32),
+        "on_route": np.zeros((num_l, 1), bool),
+    }
+    lines = [_resample(c, 1.0, num_q) for c in candidates if len(c) >= 2]
+    lines = [ln for ln in lines if len(ln) >= 2]
+    if lines:
+        err = np.array([_follow_error(ln, future) for ln in lines])
+        flagged = np.array(flagged[: len(lines)])
+        on_route = flagged if flagged.any() else np.arange(len(lines)) == np.argmin(err)
+        order = np.lexsort((err, ~on_route))[:num_l]
+        for row, i in enumerate(order):
+            ln = lines[i]
+            n = len(ln)
+            out["x"][row, :n] = ln[:, 0]
+            out["y"][row, :n] = ln[:, 1]
+            out["z"][row, :n] = 0.0
+            out["valid"][row, :n] = True
+            out["arc_length"][row, :n] = np.arange(n, dtype=np.float32)
+            out["on_route"][row, 0] = bool(on_route[i])
+    return datatypes.Paths(**{k: np.asarray(v) for k, v in out.items()})

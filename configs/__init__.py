@@ -1,0 +1,1 @@
+"""Experiment presets; each module defines `get_config() -> ExperimentConfig`."""

@@ -1,0 +1,39 @@
+"""A model that trains to a useful policy on a 2-core CPU in under an hour.
+
+Same architecture as `paper` (DPE + CMD with a scene-aware router), narrower and
+shallower, with fewer tokens: D = 64, 2 encoder + 3 decoder layers, 8 routed
+experts top-2 plus 1 shared, 16 agents, 48 map pieces, 3 reference lines.
+"""
+
+from carplan_jax import config as _config
+
+
+def get_config() -> _config.ExperimentConfig:
+    return _config.ExperimentConfig(
+        name="cpu",
+        model=_config.ModelConfig(
+            dim=64,
+            num_heads=4,
+            encoder_layers=2,
+            decoder_layers=3,
+            num_modes=6,
+            fourier_bands=16,
+            num_experts=8,
+            top_k=2,
+            num_shared_experts=1,
+            expert_hidden=64,
+            dense_swiglu_hidden=128,
+            drop_path=0.1,
+        ),
+        features=_config.FeatureConfig(
+            num_agents=16,
+            num_polylines=48,
+            points_per_polyline=10,
+            max_map_pieces=1024,
+            num_ref_lines=3,
+            ref_points=40,
+            ref_spacing=3.0,
+        ),
+        optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=200),
+        train=_config.TrainConfig(batch_size=32, num_steps=5000, log_every=50),
+    )

@@ -1,0 +1,14 @@
+"""The paper's sizes: D = 128, 4 + 4 layers, 16 routed experts top-2, 2 shared."""
+
+from carplan_jax import config as _config
+
+
+def get_config() -> _config.ExperimentConfig:
+    return _config.ExperimentConfig(
+        name="paper",
+        model=_config.ModelConfig(),
+        features=_config.FeatureConfig(),
+        loss=_config.LossConfig(),
+        optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=3000),
+        train=_config.TrainConfig(batch_size=128, num_steps=200_000),
+    )
