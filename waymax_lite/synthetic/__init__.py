@@ -1,0 +1,39 @@
+"""Synthetic WOMD-layout driving scenarios: the embedded default dataset.
+
+`generate_scenario(split, index, config)` returns scenario `index` of a named
+split (`synthetic-train` unbounded, `synthetic-val` / `synthetic-test` 1,000
+held-out scenes each) as a `SimulatorState` with 91 steps at 10 Hz, current
+index 10, an expert SDC, traffic, pedestrians, cyclists, parked cars, traffic
+lights and a roadgraph with WOMD type ids. Each scenario is a pure function of
+(split seed, index).
+"""
+
+from waymax_lite.synthetic.roads import LAYOUTS, RoadNetwork, build_network
+from waymax_lite.synthetic.scenario import (
+    GenerationError,
+    ScenarioInfo,
+    SyntheticConfig,
+    generate_batch,
+    generate_flat,
+    generate_scenario,
+    stack_flat,
+    state_from_flat,
+)
+from waymax_lite.synthetic.splits import SPLITS, get_split, scenario_id
+
+__all__ = [
+    "LAYOUTS",
+    "SPLITS",
+    "GenerationError",
+    "RoadNetwork",
+    "ScenarioInfo",
+    "SyntheticConfig",
+    "build_network",
+    "generate_batch",
+    "generate_flat",
+    "generate_scenario",
+    "get_split",
+    "scenario_id",
+    "stack_flat",
+    "state_from_flat",
+]

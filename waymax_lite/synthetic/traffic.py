@@ -1,0 +1,656 @@
+"""Traffic simulation on a `RoadNetwork` (host numpy, 10 Hz).
+
+Movers (vehicles, cyclists, the SDC) follow lane-graph routes in Frenet
+coordinates (arc length `s` along the route, lateral offset `d` used only while
+changing lanes). Longitudinal control is IDM against (a) the nearest obstacle
+whose box lies in the path ahead (any object type, pedestrians predicted 2 s
+ahead), (b) virtual stop lines: red/amber lights, stop signs, occupied or
+unsafe junction conflicts, lane ends. Lane changes are MOBIL-style (incentive
+with politeness, gap acceptance with a safe deceleration bound). Pedestrians
+walk along crosswalk / jaywalk / sidewalk paths and only step onto the road
+when every approaching vehicle can still stop comfortably.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from waymax_lite.synthetic import roads
+
+DT = 0.1
+DS = roads.LANE_DS
+WIN = 90  # look-ahead samples
+STRIDE = 2  # route samples per look-ahead sample (1 m)
+MAX_ROUTE = 1600  # route samples (800 m)
+
+VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
+MOVER, PED, PARKED = 0, 1, 2
+
+
+@dataclasses.dataclass
+class Route:
+    lanes: list
+    offsets: dict  # lane id -> start s in the route
+    xy: np.ndarray
+    heading: np.ndarray
+    lane_at: np.ndarray  # lane id per sample
+    vlim: np.ndarray  # speed limit per sample (curvature and lane limit)
+    length: float
+    events: list  # [(s, kind, payload)] sorted by s
+
+
+def _smooth_speed_limit(xy, lane_limit, a_lat):
+    k = np.abs(roads.curvature(xy))
+    k = np.convolve(k, np.ones(9) / 9, mode="same")
+    return np.minimum(lane_limit, np.sqrt(a_lat / np.maximum(k, 1e-4)))
+
+
+def build_route(net: roads.RoadNetwork, lane_ids: list, a_lat=2.0) -> Route:
+    pts, lane_of, offsets, lim = [], [], {}, []
+    total = 0.0
+    for m, lid in enumerate(lane_ids):
+        ln = net.lane(lid)
+        xy = ln.xy if m == 0 else ln.xy[1:]
+        if m > 0:
+            gap = np.linalg.norm(ln.xy[0] - pts[-1][-1])
+            total += gap
+        offsets[lid] = total
+        pts.append(xy)
+        lane_of.append(np.full(len(xy), lid))
+        lim.append(np.full(len(xy), ln.speed_limit))
+        total += ln.length
+    xy = np.concatenate(pts)
+    lane_of = np.concatenate(lane_of)
+    lim = np.concatenate(lim)
+    cum = roads.arclength(xy)
+    length = float(cum[-1])
+    s = np.arange(0.0, length, DS)
+    s = np.append(s, length) if length - s[-1] > 1e-6 else s
+    s = s[:MAX_ROUTE]
+    rx = np.interp(s, cum, xy[:, 0])
+    ry = np.interp(s, cum, xy[:, 1])
+    rxy = np.stack([rx, ry], -1)
+    idx = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 1)
+    vlim = _smooth_speed_limit(rxy, lim[idx], a_lat)
+    length = float(s[-1])
+    events = []
+    for m, lid in enumerate(lane_ids):
+        ln = net.lane(lid)
+        end = offsets[lid] + ln.length
+        if end > length:
+            break
+        if ln.control == "light" and ln.light >= 0:
+            events.append((end, "light", ln.light))
+        if ln.control == "stop":
+            events.append((end, "stop", lid))
+        if m + 1 < len(lane_ids) and net.conflicts.get(lane_ids[m + 1]):
+            events.append((end, "conflict", lane_ids[m + 1]))
+        if m + 1 == len(lane_ids) and ln.dead_end:
+            events.append((end, "dead", lid))
+    return Route(list(lane_ids), offsets, rxy, roads.headings(rxy), lane_of[idx], vlim,
+                 length, events)
+
+
+def random_chain(net, lane_id, rng, prefer=None, min_len=700.0, max_lanes=12):
+    """Lane ids from `lane_id` following successors; `prefer` picks movements."""
+    out = [lane_id]
+    total = net.lane(lane_id).length
+    while total < min_len and len(out) < max_lanes:
+        succ = net.lane(out[-1]).successors
+        if not succ:
+            break
+        choice = None
+        if prefer is not None:
+            cand = [s for s in succ if net.lane(s).movement == prefer]
+            if cand:
+                choice = cand[0]
+                prefer = None
+        if choice is None:
+            if len(succ) > 1:
+                # default mix: mostly straight
+                w = np.array([{"straight": 3.0, "left": 1.0, "right": 1.2, "uturn": 0.05,
+                               "ring": 2.0, "exit": 1.0}.get(net.lane(s).movement, 1.0)
+                              for s in succ])
+                choice = succ[int(rng.choice(len(succ), p=w / w.sum()))]
+            else:
+                choice = succ[0]
+        if choice in out:  # ring loops
+            if net.lane(choice).movement == "ring" and out.count(choice) >= 1:
+                exits = [s for s in succ if net.lane(s).movement == "exit"]
+                if exits:
+                    choice = exits[0]
+                else:
+                    break
+        out.append(choice)
+        total += net.lane(choice).length
+    return out
+
+
+@dataclasses.dataclass
+class Params:
+    v0_factor: float
+    T: float
+    s0: float
+    a: float
+    b: float
+    margin: float  # lateral safety margin [m]
+    gap_time: float  # gap acceptance at yield conflicts [s]
+    b_safe: float  # MOBIL safe deceleration of the new follower
+    politeness: float
+    a_lat: float
+
+
+def sample_params(rng, kind, sdc=False):
+    if sdc:
+        return Params(float(rng.uniform(0.9, 1.02)), float(rng.uniform(1.5, 2.1)), 3.0,
+                      float(rng.uniform(1.2, 1.7)), 2.0, 0.55, 5.0, 1.2, 0.5, 1.8)
+    if kind == CYCLIST:
+        return Params(float(rng.uniform(0.6, 1.0)), 1.2, 1.5, 1.0, 2.0, 0.3, 5.0, 2.0, 0.2, 2.0)
+    return Params(float(rng.uniform(0.85, 1.12)), float(rng.uniform(1.1, 2.0)),
+                  float(rng.uniform(2.0, 3.0)), float(rng.uniform(1.2, 2.2)),
+                  float(rng.uniform(2.0, 3.0)), 0.35, float(rng.uniform(4.0, 5.5)), 2.0,
+                  float(rng.uniform(0.1, 0.5)), float(rng.uniform(1.8, 2.6)))
+
+
+def idm(v, v0, gap, dv, p: Params, s0=None):
+    s0 = p.s0 if s0 is None else s0
+    s_star = s0 + np.maximum(0.0, v * p.T + v * dv / (2 * np.sqrt(p.a * p.b)))
+    return p.a * (1 - (v / max(v0, 0.1)) ** 4 - (s_star / np.maximum(gap, 0.1)) ** 2)
+
+
+def light_state(signal, group, t):
+    """GO / CAUTION / STOP (6/5/4) of light `group` at time `t` [s]."""
+    if signal is None:
+        return 6
+    period = signal["green"] + signal["yellow"] + signal["all_red"]
+    cycle = period * signal["groups"]
+    tc = (t + signal["offset"]) % cycle
+    tg = (tc - group * period) % cycle
+    if tg < signal["green"]:
+        return 6
+    if tg < signal["green"] + signal["yellow"]:
+        return 5
+    return 4
+
+
+class Sim:
+    """The traffic simulation of one scenario."""
+
+    def __init__(self, net: roads.RoadNetwork, rng: np.random.Generator, t0: float):
+        self.net, self.rng, self.t = net, rng, t0
+        self.lane_prio = {ln.id: ln.priority for ln in net.lanes}
+        # Agent table (python lists; arrays rebuilt per step).
+        self.kind, self.otype, self.size = [], [], []
+        self.route, self.params, self.s, self.v, self.d = [], [], [], [], []
+        self.lc = []  # (t_elapsed, duration, d0) or None
+        self.active, self.pose = [], []  # pose = (x, y, yaw, vx, vy)
+        self.ped_path, self.ped_wait = [], []
+        self.stopped_at, self.stop_time, self.commit, self.go_light = [], [], [], []
+        self.lc_intent = []  # (t_from, side) or None
+        self.left_scene = []
+        self.acc = []
+        self.history = []
+
+    # -- agents ---------------------------------------------------------------
+
+    def _new(self, kind, otype, size, pose, params=None, route=None, s=0.0, v=0.0):
+        self.kind.append(kind)
+        self.otype.append(otype)
+        self.size.append(size)
+        self.route.append(route)
+        self.params.append(params)
+        self.s.append(s)
+        self.v.append(v)
+        self.d.append(0.0)
+        self.lc.append(None)
+        self.active.append(True)
+        self.pose.append(pose)
+        self.ped_path.append(None)
+        self.ped_wait.append(0.0)
+        self.stopped_at.append(-1.0)
+        self.stop_time.append(0.0)
+        self.commit.append(None)
+        self.go_light.append(-1.0)
+        self.lc_intent.append(None)
+        self.left_scene.append(False)
+        self.acc.append(0.0)
+        return len(self.kind) - 1
+
+    def add_mover(self, route: Route, s, v, size, otype, params):
+        i = self._new(MOVER, otype, size, None, params, route, s, v)
+        self.pose[i] = self._route_pose(i)
+        return i
+
+    def add_parked(self, xy, yaw, size):
+        return self._new(PARKED, VEHICLE, size, (xy[0], xy[1], yaw, 0.0, 0.0))
+
+    def add_ped(self, path: roads.PedPath, s, speed, size, wait=0.0, sidewalk=False):
+        h = roads.headings(path.xy)
+        i = self._new(PED, PEDESTRIAN, size, None, None, None, s, 0.0)
+        self.ped_path[i] = (path, h, roads.arclength(path.xy), speed, sidewalk)
+        self.ped_wait[i] = wait
+        self.pose[i] = self._ped_pose(i, 0.0)
+        return i
+
+    def _route_pose(self, i):
+        r = self.route[i]
+        f = min(self.s[i] / DS, len(r.xy) - 1.001)
+        k = int(f)
+        w = f - k
+        xy = r.xy[k] * (1 - w) + r.xy[k + 1] * w
+        h = r.heading[k] if w < 0.5 else r.heading[k + 1]
+        d, dd = self.d[i], 0.0
+        if self.lc[i] is not None:
+            te, dur, d0 = self.lc[i]
+            x = min(te / dur, 1.0)
+            d = d0 * (1 - (10 * x**3 - 15 * x**4 + 6 * x**5))
+            dd = -d0 * (30 * x**2 - 60 * x**3 + 30 * x**4) / dur
+            self.d[i] = d
+        nrm = np.array([-np.sin(h), np.cos(h)])
+        p = xy + d * nrm
+        v = self.v[i]
+        vel = v * np.array([np.cos(h), np.sin(h)]) + dd * nrm
+        yaw = h + (np.arctan2(dd, v) if v > 0.5 else 0.0)
+        return (p[0], p[1], yaw, vel[0], vel[1])
+
+    def _ped_pose(self, i, v):
+        path, h, cum, _, _ = self.ped_path[i]
+        s = self.s[i]
+        x = np.interp(s, cum, path.xy[:, 0])
+        y = np.interp(s, cum, path.xy[:, 1])
+        k = min(int(np.searchsorted(cum, s)), len(h) - 1)
+        yaw = h[k]
+        return (x, y, yaw, v * np.cos(yaw), v * np.sin(yaw))
+
+    # -- one step -------------------------------------------------------------
+
+    def _arrays(self):
+        n = len(self.kind)
+        act = np.array(self.active)
+        pose = np.array([p if p is not None else (0, 0, 0, 0, 0) for p in self.pose])
+        size = np.array(self.size)
+        return n, act, pose, size
+
+    def _windows(self, movers):
+        """Look-ahead samples of every mover: xy (M, W, 2), heading, lane, valid."""
+        m = len(movers)
+        xy = np.zeros((m, WIN, 2))
+        hh = np.zeros((m, WIN))
+        lane = np.full((m, WIN), -1)
+        vl = np.zeros((m, WIN))
+        valid = np.zeros((m, WIN), bool)
+        for r_i, i in enumerate(movers):
+            r = self.route[i]
+            k0 = int(self.s[i] / DS)
+            idx = k0 + STRIDE * np.arange(WIN)
+            ok = idx < len(r.xy)
+            idx = np.minimum(idx, len(r.xy) - 1)
+            xy[r_i] = r.xy[idx]
+            hh[r_i] = r.heading[idx]
+            lane[r_i] = r.lane_at[idx]
+            vl[r_i] = r.vlim[idx]
+            valid[r_i] = ok
+        return xy, hh, lane, vl, valid
+
+    def lane_of(self, i):
+        r = self.route[i]
+        k = min(int(self.s[i] / DS), len(r.lane_at) - 1)
+        return int(r.lane_at[k])
+
+    def step(self):
+        n, act, pose, size = self._arrays()
+        movers = [i for i in range(n) if act[i] and self.kind[i] == MOVER]
+        mv = np.array(movers, int)
+        obst = np.nonzero(act)[0]
+        W = self._windows(movers) if movers else None
+        gap_lead = np.full(n, np.inf)
+        v_lead = np.zeros(n)
+        if movers and len(obst) > 1:
+            gap_lead, v_lead = self._leaders(mv, obst, pose, size, W, gap_lead, v_lead)
+        self._pedestrians(W, mv, pose, size)
+        acc = np.zeros(n)
+        for r_i, i in enumerate(movers):
+            acc[i] = self._accel(i, r_i, W, gap_lead[i], v_lead[i])
+        for i in movers:
+            self.acc[i] = acc[i]
+        step_no = int(round(self.t / DT))
+        for r_i, i in enumerate(movers):
+            if (step_no + i) % 10 == 0:
+                self._mobil(i, acc, gap_lead, v_lead)
+        for i in movers:
+            self._integrate(i, acc[i])
+        self.t += DT
+
+    def _leaders(self, mv, obst, pose, size, W, gap_lead, v_lead):
+        wxy, wh, wlane, _, wvalid = W
+        cx, cy = pose[:, 0], pose[:, 1]
+        pi = np.repeat(np.arange(len(mv)), len(obst))
+        pj = np.tile(obst, len(mv))
+        i_g = mv[pi]
+        keep = (i_g != pj)
+        dist = np.hypot(cx[pj] - cx[i_g], cy[pj] - cy[i_g])
+        keep &= dist < STRIDE * DS * WIN + 12.0
+        pi, pj, i_g = pi[keep], pj[keep], i_g[keep]
+        if len(pi) == 0:
+            return gap_lead, v_lead
+        kinds = np.array(self.kind)
+        ped = kinds[pj] == PED
+        cj = pose[pj, :2]
+        cjp = cj + 2.0 * pose[pj, 3:5] * ped[:, None]  # peds predicted 2 s ahead
+        best_gap = np.full(len(pi), np.inf)
+        best_v = np.zeros(len(pi))
+        lane_j = np.array([self.lane_of(j) if kinds[j] == MOVER else -2 for j in range(len(kinds))])
+        for c in (cj, cjp):
+            rel = c[:, None, :] - wxy[pi]  # (P, W, 2)
+            d2 = np.einsum("pwk,pwk->pw", rel, rel)
+            d2 = np.where(wvalid[pi], d2, np.inf)
+            k = np.argmin(d2, axis=1)
+            rk = rel[np.arange(len(pi)), k]
+            hk = wh[pi, k]
+            t = np.stack([np.cos(hk), np.sin(hk)], -1)
+            lon = np.sum(rk * t, -1)
+            lat = rk[:, 1] * t[:, 0] - rk[:, 0] * t[:, 1]
+            dpsi = pose[pj, 2] - hk
+            hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
+            ext_lat = np.abs(hl_j * np.sin(dpsi)) + np.abs(hw_j * np.cos(dpsi))
+            ext_lon = np.abs(hl_j * np.cos(dpsi)) + np.abs(hw_j * np.sin(dpsi))
+            margin = np.array([self.params[i].margin for i in i_g]) + 0.9 * ped
+            blocking = np.abs(lat) < size[i_g, 1] / 2 + ext_lat + margin
+            same_lane = (wlane[pi, k] == lane_j[pj]) & (np.abs(lat) < 4.5)
+            blocking |= same_lane
+            s_ahead = k * STRIDE * DS + lon
+            ahead = (s_ahead > -0.2) & ~((k == WIN - 1) & (lon > 1.0))
+            gap = s_ahead - size[i_g, 0] / 2 - ext_lon
+            # objects already beside/behind the front are not leaders unless overlapping ahead
+            ok = blocking & ahead & (s_ahead + ext_lon > size[i_g, 0] / 2 - 0.5)
+            g = np.where(ok, gap, np.inf)
+            vj = np.hypot(pose[pj, 3], pose[pj, 4]) * np.cos(np.arctan2(pose[pj, 4], pose[pj, 3]) - hk)
+            better = g < best_gap
+            best_gap = np.where(better, g, best_gap)
+            best_v = np.where(better, np.maximum(vj, 0.0) * (~ped), best_v)
+        order = np.lexsort((best_gap, i_g))
+        i_s, g_s, v_s = i_g[order], best_gap[order], best_v[order]
+        first = np.ones(len(i_s), bool)
+        first[1:] = i_s[1:] != i_s[:-1]
+        gap_lead[i_s[first]] = g_s[first]
+        v_lead[i_s[first]] = v_s[first]
+        return gap_lead, v_lead
+
+    def _front_dist(self, i, s_event):
+        return s_event - self.s[i] - self.size[i][0] / 2
+
+    def _occupant(self, j, lane_id, s_conf):
+        """Whether mover j is on `lane_id` before passing its conflict point."""
+        r = self.route[j]
+        if self.commit[j] == lane_id:
+            return True
+        off = r.offsets.get(lane_id)
+        if off is None:
+            return False
+        hl = self.size[j][0] / 2
+        return self.s[j] + hl > off - 0.5 and self.s[j] - hl < off + s_conf + 3.0
+
+    def _clear(self, i, lane_c):
+        """Whether mover i may enter junction lane `lane_c` now."""
+        p_c = self.lane_prio[lane_c]
+        p = self.params[i]
+        for b, s_c, s_b in self.net.conflicts[lane_c]:
+            p_b = self.lane_prio[b]
+            for j in range(len(self.kind)):
+                if j == i or not self.active[j] or self.kind[j] != MOVER:
+                    continue
+                if self._occupant(j, b, s_b):
+                    return False
+                if p_b > p_c:
+                    off = self.route[j].offsets.get(b)
+                    if off is None:
+                        continue
+                    dist = off + s_b - (self.s[j] + self.size[j][0] / 2)
+                    if dist >= -1.0 and (dist < 8.0 or dist < self.v[j] * p.gap_time):
+                        return False
+        return True
+
+    def _accel(self, i, r_i, W, gap, vlead):
+        p = self.params[i]
+        v = self.v[i]
+        r = self.route[i]
+        # desired speed with anticipation of curves / lower limits ahead
+        _, _, _, wvl, wvalid = W
+        dist = np.arange(WIN) * STRIDE * DS
+        vmax = np.sqrt(np.maximum(wvl[r_i] * p.v0_factor, 0.0) ** 2 + 2 * 1.2 * dist)
+        v0 = float(np.min(np.where(wvalid[r_i], vmax, np.inf)))
+        v0 = max(v0, 0.5)
+        a_free = p.a * (1 - (v / v0) ** 4)
+        a = max(a_free, -3.0)
+        if np.isfinite(gap):
+            a = min(a, idm(v, v0, gap, v - vlead, p))
+        # virtual stops
+        for s_e, kind, pay in r.events:
+            d = self._front_dist(i, s_e)
+            if d < -0.5 or d > 90.0:
+                if d < -0.5 and kind == "conflict" and self.commit[i] == pay:
+                    # release commitment once the rear has left the lane
+                    ln = self.net.lane(pay)
+                    if self.s[i] - self.size[i][0] / 2 > r.offsets[pay] + ln.length:
+                        self.commit[i] = None
+                continue
+            stop = False
+            if kind == "light":
+                st = light_state(self.net.signal, self.net.lights[pay]["group"], self.t)
+                if self.go_light[i] == s_e:
+                    stop = False
+                elif st == 6:
+                    stop = False
+                    if d < v * v / (2 * 2.5) + 2.0:
+                        self.go_light[i] = s_e
+                elif st == 5:
+                    if d < v * v / (2 * 3.5) + 0.5 and v > 1.0:
+                        self.go_light[i] = s_e
+                    else:
+                        stop = True
+                else:
+                    stop = True
+            elif kind == "stop":
+                if self.stopped_at[i] != s_e:
+                    if d < 3.0 and v < 0.3:
+                        self.stop_time[i] += DT
+                        if self.stop_time[i] > 1.0:
+                            self.stopped_at[i] = s_e
+                            self.stop_time[i] = 0.0
+                    stop = self.stopped_at[i] != s_e
+            elif kind == "conflict":
+                if self.commit[i] != pay:
+                    d_commit = v * v / (2 * 2.5) + 4.0
+                    if d <= d_commit:
+                        if self._clear(i, pay):
+                            self.commit[i] = pay
+                        else:
+                            stop = True
+            elif kind == "dead":
+                stop = True
+            if stop:
+                a = min(a, idm(v, v0, d - 0.5, v, p, s0=0.5))
+        return float(np.clip(a, -7.5, p.a))
+
+    def _integrate(self, i, a):
+        v = self.v[i]
+        v_new = v + a * DT
+        if v_new < 0:
+            ds = v * v / (2 * max(-a, 1e-6)) if a < 0 else 0.0
+            v_new = 0.0
+        else:
+            ds = 0.5 * (v + v_new) * DT
+        self.v[i] = v_new
+        self.s[i] += ds
+        if self.lc[i] is not None:
+            te, dur, d0 = self.lc[i]
+            te += DT
+            self.lc[i] = None if te >= dur else (te, dur, d0)
+            if self.lc[i] is None:
+                self.d[i] = 0.0
+        r = self.route[i]
+        if self.s[i] + self.size[i][0] / 2 >= r.length - 0.3:
+            last = self.net.lane(r.lanes[-1])
+            if not last.dead_end:
+                self.active[i] = False
+                self.left_scene[i] = True
+                return
+            self.s[i] = min(self.s[i], r.length - self.size[i][0] / 2 - 0.3)
+            self.v[i] = 0.0
+        self.pose[i] = self._route_pose(i)
+
+    # -- lane changes ---------------------------------------------------------
+
+    def _mobil(self, i, acc, gap_lead, v_lead):
+        if self.lc[i] is not None or self.otype[i] != VEHICLE or self.commit[i] is not None:
+            return
+        lid = self.lane_of(i)
+        ln = self.net.lane(lid)
+        if ln.junction or ln.arm >= 0:
+            return
+        r = self.route[i]
+        remaining = r.offsets.get(lid, 0.0) + ln.length - self.s[i]
+        mandatory = ln.dead_end
+        intent = self.lc_intent[i]
+        forced_side = None
+        if intent is not None and self.t >= intent[0]:
+            forced_side = intent[1]
+        if not mandatory and remaining < 60.0:
+            return
+        if mandatory and remaining < 8.0:
+            return
+        p = self.params[i]
+        best = None
+        for side, tgt in (("left", ln.left), ("right", ln.right)):
+            if tgt < 0:
+                continue
+            if forced_side is not None and side != forced_side:
+                continue
+            t_ln = self.net.lane(tgt)
+            x, y = self.pose[i][0], self.pose[i][1]
+            dd = np.hypot(t_ln.xy[:, 0] - x, t_ln.xy[:, 1] - y)
+            k = int(np.argmin(dd))
+            s_t = float(t_ln.s[k])
+            if t_ln.length - s_t < 40.0:
+                continue
+            hk = t_ln.heading[k]
+            rel = np.array([x, y]) - t_ln.xy[k]
+            d0 = float(-rel[0] * np.sin(hk) + rel[1] * np.cos(hk))
+            lead, fol = None, None
+            for j in range(len(self.kind)):
+                if j == i or not self.active[j] or self.kind[j] != MOVER:
+                    continue
+                off = self.route[j].offsets.get(tgt)
+                if off is None:
+                    continue
+                sj = self.s[j] - off
+                if sj < -10 or sj > t_ln.length + 10:
+                    continue
+                if self.lane_of(j) != tgt and not (self.lc[j] is not None):
+                    continue
+                if sj >= s_t:
+                    if lead is None or sj < lead[1]:
+                        lead = (j, sj)
+                else:
+                    if fol is None or sj > fol[1]:
+                        fol = (j, sj)
+            hl = self.size[i][0] / 2
+            v = self.v[i]
+            v0 = max(ln.speed_limit * p.v0_factor, 1.0)
+            if lead is not None:
+                j, sj = lead
+                g_f = sj - s_t - hl - self.size[j][0] / 2
+                if g_f < 3.0 + 0.6 * v:
+                    continue
+                a_new = idm(v, v0, g_f, v - self.v[j], p)
+            else:
+                a_new = p.a * (1 - (v / v0) ** 4)
+            a_fol_new = a_fol_old = 0.0
+            if fol is not None:
+                j, sj = fol
+                g_b = s_t - sj - hl - self.size[j][0] / 2
+                if g_b < 4.0 + 0.8 * self.v[j]:
+                    continue
+                pj = self.params[j]
+                v0j = max(t_ln.speed_limit * pj.v0_factor, 1.0)
+                a_fol_new = idm(self.v[j], v0j, g_b, self.v[j] - v, pj)
+                if a_fol_new < -min(p.b_safe, pj.b_safe):
+                    continue
+                a_fol_old = acc[j]
+            gain = a_new - acc[i] + p.politeness * (a_fol_new - a_fol_old)
+            if side == "right":
+                gain += 0.1
+            if mandatory or forced_side is not None or gain > 0.35:
+                score = gain + (10.0 if (mandatory or forced_side) else 0.0)
+                if best is None or score > best[0]:
+                    best = (score, tgt, s_t, d0)
+        if best is None:
+            return
+        _, tgt, s_t, d0 = best
+        if abs(d0) > 6.0:
+            return
+        chain = random_chain(self.net, tgt, self.rng)
+        new_r = build_route(self.net, chain, a_lat=self.params[i].a_lat)
+        self.route[i] = new_r
+        self.s[i] = s_t
+        self.lc[i] = (0.0, float(np.clip(self.rng.uniform(3.5, 5.0), 3.0, 6.0)), d0)
+        self.lc_intent[i] = None
+        self.stopped_at[i] = -1.0
+        self.go_light[i] = -1.0
+
+    # -- pedestrians ----------------------------------------------------------
+
+    def _pedestrians(self, W, mv, pose, size):
+        for i in range(len(self.kind)):
+            if not self.active[i] or self.kind[i] != PED:
+                continue
+            path, h, cum, speed, sidewalk = self.ped_path[i]
+            s = self.s[i]
+            v = 0.0
+            if s >= cum[-1] - 0.05:
+                v = 0.0
+            elif self.ped_wait[i] > 0:
+                self.ped_wait[i] -= DT
+            elif sidewalk or s > path.start_s + 0.05 or self._ped_safe(path, W, mv, pose, size):
+                v = speed
+            self.s[i] = min(s + v * DT, cum[-1])
+            self.pose[i] = self._ped_pose(i, v)
+
+    def _ped_safe(self, path, W, mv, pose, size):
+        if path.zone is None or W is None or len(mv) == 0:
+            return True
+        c, ax, hl, hw = path.zone
+        wxy, _, _, _, wvalid = W
+        rel = wxy - c
+        u = rel @ ax
+        w = rel @ np.array([-ax[1], ax[0]])
+        hw_i = size[mv, 1][:, None] / 2
+        inside = (np.abs(u) < hl + 0.5) & (np.abs(w) < hw + hw_i + 0.5) & wvalid
+        has = inside.any(axis=1)
+        k = np.argmax(inside, axis=1)
+        for r_i in np.nonzero(has)[0]:
+            i = mv[r_i]
+            d = k[r_i] * STRIDE * DS - size[i, 0] / 2
+            v = self.v[i]
+            if d < v * v / (2 * 2.0) + 8.0 + v:
+                return False
+        # nobody standing on the zone either
+        rel = pose[mv, :2] - c
+        u = rel @ ax
+        w = rel @ np.array([-ax[1], ax[0]])
+        if np.any((np.abs(u) < hl + 1.0) & (np.abs(w) < hw + size[mv, 0] / 2)):
+            return False
+        return True
+
+    # -- recording --------------------------------------------------------------
+
+    def record(self):
+        n = len(self.kind)
+        frame = np.zeros((n, 6))
+        for i in range(n):
+            if self.active[i] and self.pose[i] is not None:
+                frame[i, :5] = self.pose[i]
+                frame[i, 5] = 1.0
+        self.history.append(frame)
