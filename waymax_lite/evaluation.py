@@ -257,12 +257,18 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def to_json(results: Any, path: str | None = None, indent: int = 2) -> str:
-    """Serialises `aggregate` results (or a dict of them) to JSON.
+def to_json(results: Any) -> Any:
+    """A JSON-serialisable copy of `aggregate` results (or any nest of them).
 
-    numpy / jax arrays become lists, non-finite floats null. Writes `path` if given.
+    numpy / jax arrays become lists, numpy scalars Python numbers, non-finite
+    floats None; `json.dumps(to_json(x))` always works.
     """
-    text = json.dumps(_jsonable(results), indent=indent, sort_keys=False)
+    return _jsonable(results)
+
+
+def dumps_json(results: Any, path: str | None = None, indent: int = 2) -> str:
+    """`to_json(results)` as a JSON string; also written to `path` if given."""
+    text = json.dumps(to_json(results), indent=indent)
     if path is not None:
         with open(path, "w", encoding="utf-8") as f:
             f.write(text + "\n")

@@ -298,37 +298,6 @@ def log_divergence(state: datatypes.SimulatorState) -> MetricResult:
     return _result(dist, sim.valid & log.valid)
 
 
-def _bicycle_inverse_unclipped(
-    traj_t: datatypes.Trajectory, traj_next: datatypes.Trajectory, dt: float
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Bicycle inverse (spec section 3.1) WITHOUT the action clip.
-
-    a = (|v1| - |v0|) / dt; target yaw = velocity heading of step 1 unless
-    |v1| <= 0.6 (then its yaw); kappa = wrap(yaw1* - yaw0) / (|v0| dt + a dt^2 / 2),
-    0 if |v0| < 0.6 or |v1| < 0.6; invalid -> 0.
-
-    Args:
-      traj_t, traj_next: `(..., A, 1)` consecutive steps.
-      dt: step [s].
-
-    Returns:
-      `(accel, curvature, valid)`, each `(..., A, 1)`.
-    """
-    v0 = jnp.hypot(traj_t.vel_x, traj_t.vel_y)
-    v1 = jnp.hypot(traj_next.vel_x, traj_next.vel_y)
-    valid = traj_t.valid & traj_next.valid
-    accel = (v1 - v0) / dt
-    vel_heading = jnp.arctan2(traj_next.vel_y, traj_next.vel_x)
-    target_yaw = jnp.where(v1 <= 0.6, traj_next.yaw, vel_heading)
-    denom = v0 * dt + 0.5 * accel * dt * dt
-    moving = (v0 >= 0.6) & (v1 >= 0.6)
-    safe = jnp.where(moving, denom, 1.0)
-    kappa = jnp.where(moving, geometry.wrap_angle(target_yaw - traj_t.yaw) / safe, 0.0)
-    accel = jnp.where(valid, accel, 0.0)
-    kappa = jnp.where(valid, kappa, 0.0)
-    return accel, kappa, valid
-
-
 def kinematic_infeasibility(
     state: datatypes.SimulatorState,
     max_accel: float = LD_MAX_ACCEL,
@@ -336,8 +305,9 @@ def kinematic_infeasibility(
 ) -> MetricResult:
     """Whether the sim transition `timestep-1 -> timestep` breaks the bicycle limits.
 
-    Infers (a, kappa) with the bicycle inverse on the sim trajectory (unclipped) and
-    flags `|a| > max_accel + 1e-3` or `|kappa| > max_curvature + 1e-3`.
+    Infers (a, kappa) with `dynamics.bicycle_inverse_controls` (the unclipped
+    bicycle inverse, spec section 3.1) on the sim trajectory and flags
+    `|a| > max_accel + 1e-3` or `|kappa| > max_curvature + 1e-3`.
 
     Args:
       state: unbatched state.
@@ -347,10 +317,12 @@ def kinematic_infeasibility(
     Returns:
       `(A,)` value 1.0 if infeasible; valid = both steps valid and `timestep >= 1`.
     """
+    from waymax_lite.dynamics import bicycle_inverse_controls
+
     t = jnp.asarray(state.timestep, jnp.int32)
     prev = state.sim_trajectory.at(jnp.maximum(t - 1, 0))
     cur = state.sim_trajectory.at(t)
-    accel, kappa, valid = _bicycle_inverse_unclipped(prev, cur, datatypes.DT)
+    accel, kappa, valid = bicycle_inverse_controls(prev, cur, datatypes.DT)
     bad = (jnp.abs(accel) > max_accel + INFEASIBILITY_TOL) | (
         jnp.abs(kappa) > max_curvature + INFEASIBILITY_TOL
     )

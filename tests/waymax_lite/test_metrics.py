@@ -532,39 +532,48 @@ def _tree_equal(a, b):
         )
 
 
-def test_sdc_metrics_jit_and_vmap_match_loop():
+def test_jit_vmap_match_eager_loop():
+    """jit(vmap(f)) over a batch == the un-jitted per-scenario loop."""
     states = _batch_states()
-    prefilter = jax.jit(metrics.prefilter_road_edges, static_argnames="k")
-    filts = [prefilter(s, k=32) for s in states]
-    sdc_jit = jax.jit(metrics.sdc_metrics)
-    loop = [sdc_jit(s, f) for s, f in zip(states, filts, strict=True)]
-    # No-jit == jit on one scenario.
-    _tree_equal(metrics.sdc_metrics(states[1], filts[1]), loop[1])
-    _tree_equal(J.prefilter_road_edges(states[1], k=32), filts[1])
     batch = datatypes.stack_states(states)
+    # Eager loop for the SDC kernels (no jit anywhere).
+    filts = [metrics.prefilter_road_edges(s, k=32) for s in states]
+    sdc_loop = [metrics.sdc_metrics(s, f) for s, f in zip(states, filts, strict=True)]
+    # (The full metrics reuse the same primitives; jit them to keep the test fast.)
+    full_loop = [J.run_metrics(s) for s in states]
     bfilt = jax.jit(jax.vmap(lambda s: metrics.prefilter_road_edges(s, k=32)))(batch)
     _tree_equal(bfilt, jax.tree.map(lambda *x: jnp.stack(x), *filts))
-    out = jax.jit(jax.vmap(metrics.sdc_metrics))(batch, bfilt)
-    for i, ref in enumerate(loop):
-        _tree_equal(jax.tree.map(lambda x, i=i: x[i], out), ref)
-    assert out["overlap"].value.shape == (3,)
+
+    @jax.jit
+    @jax.vmap
+    def both(s, f):
+        return metrics.sdc_metrics(s, f), metrics.run_metrics(s)
+
+    sdc_out, full_out = both(batch, bfilt)
+    for i in range(len(states)):
+        _tree_equal(jax.tree.map(lambda x, i=i: x[i], sdc_out), sdc_loop[i])
+        _tree_equal(jax.tree.map(lambda x, i=i: x[i], full_out), full_loop[i])
+    assert sdc_out["overlap"].value.shape == (3,)
+    assert full_out["overlap"].value.shape == (3, 2)
     # Sanity on values: the lateral 4.5 m offset drives scenario 1 off the road;
     # the other car sits 1 or 2.5 m ahead (overlap), then 6 m (none).
-    assert [float(v) for v in out["offroad"].value] == [0.0, 1.0, 0.0]
-    assert [float(v) for v in out["overlap"].value] == [1.0, 1.0, 0.0]
+    assert [float(v) for v in sdc_out["offroad"].value] == [0.0, 1.0, 0.0]
+    assert [float(v) for v in sdc_out["overlap"].value] == [1.0, 1.0, 0.0]
+    # The SDC kernels agree with the SDC rows of the full metrics.
+    np.testing.assert_array_equal(
+        sdc_out["overlap"].value, full_out["overlap"].value[:, 1]
+    )
+    np.testing.assert_array_equal(
+        sdc_out["offroad"].value, full_out["offroad"].value[:, 1]
+    )
+    np.testing.assert_array_equal(
+        sdc_out["progression"].value, full_out["ld_progression"].value
+    )
 
 
-def test_run_metrics_jit_and_vmap_match_loop():
-    states = _batch_states()
-    run_jit = jax.jit(metrics.run_metrics)
-    loop = [run_jit(s) for s in states]
-    _tree_equal(metrics.run_metrics(states[2]), loop[2])
-    out = jax.jit(jax.vmap(metrics.run_metrics))(datatypes.stack_states(states))
-    for i, ref in enumerate(loop):
-        _tree_equal(jax.tree.map(lambda x, i=i: x[i], out), ref)
-    assert out["overlap"].value.shape == (3, 2)
+def test_run_metrics_unknown_name():
     with pytest.raises(ValueError, match="unknown metrics"):
-        metrics.run_metrics(states[0], ("nope",))
+        metrics.run_metrics(_batch_states()[0], ("nope",))
 
 
 # ------------------------------------------------------------------ real scene
