@@ -221,12 +221,8 @@ def test_offroad_polyline_end_sign_zero():
         assert float(J.offroad(st).value[0]) == 0.0
 
 
-def test_offroad_prior_index_rule_at_convex_corner():
-    # Edge heading +x along y=0 up to (0,0), then turning to +y along x=0
-    # (drivable side = left = the quadrant x<0, y>0 ... i.e. the inside).
-    # Point q = (1, -0.2) lies right of both segments: offroad. Nearest sample
-    # is the corner (0,0); its own dir (+y) gives cross(q-p, (0,1)) = 1 > 0 but
-    # the prior dir (+x) gives -0.2*... check both with a box-free query.
+def _corner_edge():
+    """Edge id 3: +x along y=0 to the corner (0, 0), then +y along x=0."""
     xs = np.arange(-10, 1, dtype=np.float32)
     ys = np.arange(1, 11, dtype=np.float32)
     xyz = np.concatenate(
@@ -236,19 +232,25 @@ def test_offroad_prior_index_rule_at_convex_corner():
     dirs[: len(xs) - 1, 0] = 1.0
     dirs[len(xs) - 1 :, 1] = 1.0
     dirs[-1] = 0.0
-    rg = make_roadgraph(xyz, dirs, 15, 3)
-    # (-0.3, 0.2) is inside (on-road) near the corner; with only dir_i (+y) the
-    # cross would be cross((-0.3, 0.2), (0, 1)) = -0.3 < 0 -> on-road either way.
-    # (0.2, -0.3): c = cross((0.2,-0.3),(0,1)) = 0.2 > 0 ; c_prior =
-    # cross((0.2,-0.3),(1,0)) = 0.3 > 0: offroad, prior not smaller.
-    # (0.3, 0.2) near the corner, outside of the +y leg but left of the +x leg:
-    # c = 0.3 (offroad by own dir), c_prior = -0.2 < c -> on-road (concave side).
+    return make_roadgraph(xyz, dirs, 15, 3), len(xs) - 1
+
+
+def test_offroad_prior_index_rule():
+    # One edge polyline (id 3): +x along y=0 up to the corner (0, 0), then +y along
+    # x=0. The corner sample's own dir is +y, its prior sample's dir is +x. The
+    # rule uses c_prior when it is smaller, i.e. a point counts as offroad only if
+    # it is right of BOTH segments (Waymax's rule, reproduced as is).
+    rg, corner = _corner_edge()
+    # Nearest sample of all three queries is the corner (0, 0):
+    # (-0.3, 0.2): c = -0.3, c_prior = -0.2 -> on-road.
+    # (0.2, -0.3): c = 0.2, c_prior = 0.3 (not smaller) -> offroad.
+    # (0.3, 0.2): c = 0.3 but c_prior = -0.2 < c -> on-road by the prior rule.
     q = jnp.array([[-0.3, 0.2], [0.2, -0.3], [0.3, 0.2]])
     d, has = J.signed_distance_to_road_edge(q, jnp.zeros(3), rg)
     assert bool(has)
     assert float(d[0]) < 0 and float(d[1]) > 0 and float(d[2]) < 0
-    # A different id on the prior sample disables the rule.
-    rg2 = rg.replace(ids=rg.ids.at[len(xs) - 1 :].set(4))
+    # A different id on the prior sample disables the rule: (0.3, 0.2) offroad.
+    rg2 = rg.replace(ids=rg.ids.at[corner:].set(4))
     d2, _ = J.signed_distance_to_road_edge(q, jnp.zeros(3), rg2)
     assert float(d2[2]) > 0
 
@@ -340,6 +342,22 @@ def test_prefilter_keeps_prior_sample():
     big = J.prefilter_road_edges(st, k=10**6)
     assert big.num_points == 2 * rg.num_points
     assert int(big.valid.sum()) == rg.num_points
+
+
+def test_prefilter_carries_prior_sample_for_the_rule():
+    # k = 1 keeps only the corner sample; the prior-index rule still needs the
+    # dropped sample before it, which the layout carries in the even slot.
+    rg, _ = _corner_edge()
+    xy = static_xy([[0.3, 0.2]])
+    st = make_state(make_traj(xy, length=0.1, width=0.1), roadgraph=rg)
+    filt = J.prefilter_road_edges(st, k=1)
+    assert filt.num_points == 2 and float(filt.x[1]) == 0.0 and float(filt.y[1]) == 0
+    q = jnp.array([[0.3, 0.2], [0.2, -0.3], [-0.3, 0.2]])
+    d_full, _ = J.signed_distance_to_road_edge(q, jnp.zeros(3), rg)
+    d_filt, _ = J.signed_distance_to_road_edge(q, jnp.zeros(3), filt)
+    np.testing.assert_array_equal(d_filt, d_full)
+    assert float(d_filt[0]) < 0  # on-road only thanks to the prior sample
+    assert float(J.sdc_offroad(st, filt).value) == float(J.offroad(st).value[0])
 
 
 def test_prefilter_fewer_edges_than_k():
@@ -618,3 +636,31 @@ def test_real_scene_logged_sdc_clean_and_prefilter_exact(womd_state):
     assert bool(jnp.all(full10.valid))
     prog = np.asarray(prog)
     assert np.all(np.diff(prog) >= -1e-6) and prog[-1] == 1.0
+
+
+@pytest.mark.womd
+def test_real_scene_prefilter_exact_for_shifted_sdc(womd_state):
+    """A laterally shifted SDC (4 m left of its log) leaves the road at some steps;
+    the prefiltered offroad still equals the full one at every step."""
+    log = womd_state.log_trajectory
+    z10 = jnp.broadcast_to(log.z[:, 10:11], log.z.shape)
+    sdc = womd_state.object_metadata.sdc_index
+    yaw = log.yaw[sdc]
+    sim = log.replace(
+        x=log.x.at[sdc].add(-4.0 * jnp.sin(yaw)),
+        y=log.y.at[sdc].add(4.0 * jnp.cos(yaw)),
+        z=z10,
+    )
+    state = womd_state.replace(sim_trajectory=sim, timestep=jnp.int32(10))
+    filt = J.prefilter_road_edges(state, k=256)
+
+    def per_t(t):
+        s = state.replace(timestep=t)
+        return (
+            metrics.sdc_offroad(s, filt).value,
+            metrics.sdc_offroad(s, s.roadgraph_points).value,
+        )
+
+    got, want = jax.jit(jax.vmap(per_t))(jnp.arange(10, 91))
+    np.testing.assert_array_equal(got, want)
+    assert 0 < int(np.sum(want)) < 81
