@@ -63,7 +63,7 @@ def choose_sdc_start(net: roads.RoadNetwork, rng: np.random.Generator, warmup_s:
     if junction:
         # Somewhere upstream of the stop line after the warm-up drive.
         v = lane.speed_limit
-        before = float(rng.uniform(8.0, 85.0)) + 0.6 * v * warmup_s
+        before = float(rng.uniform(0.0, 35.0)) + 0.6 * v * warmup_s
         s = max(2.0, lane.length - before)
     else:
         s = float(rng.uniform(0.08, 0.3) * lane.length)

@@ -125,6 +125,17 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
     lim = net.lane(lanes[0]).speed_limit
     v_sdc = float(lim * rng.uniform(0.5, 0.95))
     sdc = sim.add_mover(route, s_sdc, v_sdc, sdc_size, traffic.VEHICLE, sdc_params)
+    if net.signal is not None:
+        # Bias the signal phase so the SDC's approach often turns green soon.
+        groups = [net.lights[net.lane(lid).light]["group"] for lid in lanes
+                  if net.lane(lid).light >= 0]
+        if groups:
+            sg = net.signal
+            period = sg["green"] + sg["yellow"] + sg["all_red"]
+            cycle = period * sg["groups"]
+            x = float(rng.uniform(-6.0, sg["green"]))
+            # phase time of the SDC's group at log start t=0
+            sg["offset"] = float((x + groups[0] * period) % cycle)
     side = expert.lane_change_intent(net, lanes[0], rng)
     if side is not None:
         sim.lc_intent[sdc] = (sim.t + warm_s + float(rng.uniform(0.5, 4.0)), side)
@@ -269,11 +280,10 @@ def overlap_pairs(x, y, yaw, length, width, valid):
 def edge_signed_distance(q, edges):
     """waymax offroad signed distance of points `q (Q, 2)` to edge samples.
 
-    `edges` = (xy (R, 2), dir (R, 2), ids (R,)). Positive = off-road.
+    `edges` = (xy (R, 2), dir (R, 2), ids (R,), tree). Positive = off-road.
     """
-    exy, edir, eid = edges
-    d2 = np.sum((q[:, None, :] - exy[None]) ** 2, -1)
-    i = np.argmin(d2, 1)
+    exy, edir, eid, tree = edges
+    _, i = tree.query(q)
     ip = np.maximum(i - 1, 0)
     rel = q - exy[i]
     c = rel[:, 0] * edir[i, 1] - rel[:, 1] * edir[i, 0]
@@ -414,7 +424,10 @@ def _edge_arrays(rg):
     xy = np.stack([rg["x"], rg["y"]], -1)
     d = np.stack([rg["dir_x"], rg["dir_y"]], -1)
     # keep the original indices so i-1 semantics match waymax (ids check)
-    return xy[m].astype(np.float64), d[m].astype(np.float64), rg["ids"][m]
+    from scipy.spatial import cKDTree
+
+    exy = xy[m].astype(np.float64)
+    return exy, d[m].astype(np.float64), rg["ids"][m], cKDTree(exy if len(exy) else np.zeros((1, 2)))
 
 
 def _offroad_steps(x, y, yaw, size, valid, edges, i):

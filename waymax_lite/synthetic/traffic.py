@@ -192,6 +192,29 @@ class Sim:
         self.left_scene = []
         self.acc = []
         self.history = []
+        cap = 64
+        self.R_xy = np.zeros((cap, MAX_ROUTE, 2))
+        self.R_h = np.zeros((cap, MAX_ROUTE))
+        self.R_lane = np.full((cap, MAX_ROUTE), -1)
+        self.R_vlim = np.zeros((cap, MAX_ROUTE))
+        self.R_len = np.zeros(cap, int)
+
+    def _set_route(self, i, r):
+        if i >= len(self.R_len):
+            grow = len(self.R_len)
+            self.R_xy = np.concatenate([self.R_xy, np.zeros((grow, MAX_ROUTE, 2))])
+            self.R_h = np.concatenate([self.R_h, np.zeros((grow, MAX_ROUTE))])
+            self.R_lane = np.concatenate([self.R_lane, np.full((grow, MAX_ROUTE), -1)])
+            self.R_vlim = np.concatenate([self.R_vlim, np.zeros((grow, MAX_ROUTE))])
+            self.R_len = np.concatenate([self.R_len, np.zeros(grow, int)])
+        m = len(r.xy)
+        self.R_xy[i, :m] = r.xy
+        self.R_h[i, :m] = r.heading
+        self.R_lane[i, :m] = r.lane_at
+        self.R_lane[i, m:] = -1
+        self.R_vlim[i, :m] = r.vlim
+        self.R_len[i] = m
+        self.route[i] = r
 
     # -- agents ---------------------------------------------------------------
 
@@ -220,6 +243,7 @@ class Sim:
 
     def add_mover(self, route: Route, s, v, size, otype, params):
         i = self._new(MOVER, otype, size, None, params, route, s, v)
+        self._set_route(i, route)
         self.pose[i] = self._route_pose(i)
         return i
 
@@ -274,25 +298,16 @@ class Sim:
         return n, act, pose, size
 
     def _windows(self, movers):
-        """Look-ahead samples of every mover: xy (M, W, 2), heading, lane, valid."""
-        m = len(movers)
-        xy = np.zeros((m, WIN, 2))
-        hh = np.zeros((m, WIN))
-        lane = np.full((m, WIN), -1)
-        vl = np.zeros((m, WIN))
-        valid = np.zeros((m, WIN), bool)
-        for r_i, i in enumerate(movers):
-            r = self.route[i]
-            k0 = int(self.s[i] / DS)
-            idx = k0 + STRIDE * np.arange(WIN)
-            ok = idx < len(r.xy)
-            idx = np.minimum(idx, len(r.xy) - 1)
-            xy[r_i] = r.xy[idx]
-            hh[r_i] = r.heading[idx]
-            lane[r_i] = r.lane_at[idx]
-            vl[r_i] = r.vlim[idx]
-            valid[r_i] = ok
-        return xy, hh, lane, vl, valid
+        """Look-ahead samples of every mover: xy (M, W, 2), heading, lane, vlim, valid."""
+        mv = np.asarray(movers, int)
+        k0 = (np.array([self.s[i] for i in movers]) / DS).astype(int)
+        idx = k0[:, None] + STRIDE * np.arange(WIN)[None]
+        ln = self.R_len[mv][:, None]
+        valid = idx < ln
+        idx = np.minimum(idx, ln - 1)
+        rows = mv[:, None]
+        return (self.R_xy[rows, idx], self.R_h[rows, idx], self.R_lane[rows, idx],
+                self.R_vlim[rows, idx], valid)
 
     def lane_of(self, i):
         r = self.route[i]
@@ -304,6 +319,8 @@ class Sim:
         movers = [i for i in range(n) if act[i] and self.kind[i] == MOVER]
         mv = np.array(movers, int)
         obst = np.nonzero(act)[0]
+        self._lane_now = np.array(
+            [self.lane_of(j) if (self.kind[j] == MOVER and act[j]) else -2 for j in range(n)])
         W = self._windows(movers) if movers else None
         gap_lead = np.full(n, np.inf)
         v_lead = np.zeros(n)
@@ -311,6 +328,11 @@ class Sim:
             gap_lead, v_lead = self._leaders(mv, obst, pose, size, W, gap_lead, v_lead)
         self._pedestrians(W, mv, pose, size)
         acc = np.zeros(n)
+        if movers:
+            fac = np.array([self.params[i].v0_factor for i in movers])
+            dist = np.arange(WIN) * STRIDE * DS
+            vmax = np.sqrt((W[3] * fac[:, None]) ** 2 + 2 * 1.3 * dist[None])
+            self._v0 = np.maximum(np.min(np.where(W[4], vmax, np.inf), axis=1), 0.5)
         for r_i, i in enumerate(movers):
             acc[i] = self._accel(i, r_i, W, gap_lead[i], v_lead[i])
         for i in movers:
@@ -329,7 +351,7 @@ class Sim:
         pi = np.repeat(np.arange(len(mv)), len(obst))
         pj = np.tile(obst, len(mv))
         i_g = mv[pi]
-        keep = (i_g != pj)
+        keep = i_g != pj
         dist = np.hypot(cx[pj] - cx[i_g], cy[pj] - cy[i_g])
         keep &= dist < STRIDE * DS * WIN + 12.0
         pi, pj, i_g = pi[keep], pj[keep], i_g[keep]
@@ -339,34 +361,56 @@ class Sim:
         ped = kinds[pj] == PED
         cj = pose[pj, :2]
         cjp = cj + 2.0 * pose[pj, 3:5] * ped[:, None]  # peds predicted 2 s ahead
+        # Coarse filter: is the object near the coarse look-ahead polyline at all?
+        coarse = slice(0, WIN, 6)
+        reach = 0.5 * np.hypot(size[pj, 0], size[pj, 1]) + size[i_g, 1] / 2 + 6.5
+        near = np.zeros(len(pi), bool)
+        kc = []
+        cw_xy, cw_valid = wxy[:, coarse], wvalid[:, coarse]
+        for c in (cj, cjp):
+            rel = c[:, None, :] - cw_xy[pi]
+            d2c = np.where(cw_valid[pi], np.einsum("pwk,pwk->pw", rel, rel), np.inf)
+            kk = np.argmin(d2c, 1)
+            near |= np.sqrt(d2c[np.arange(len(pi)), kk]) < reach
+            kc.append(kk)
+        sel = near
+        pi, pj, i_g, ped, cj, cjp = pi[sel], pj[sel], i_g[sel], ped[sel], cj[sel], cjp[sel]
+        kc = [kk[sel] for kk in kc]
+        if len(pi) == 0:
+            return gap_lead, v_lead
+        local = np.arange(-6, 7)
         best_gap = np.full(len(pi), np.inf)
         best_v = np.zeros(len(pi))
-        lane_j = np.array([self.lane_of(j) if kinds[j] == MOVER else -2 for j in range(len(kinds))])
-        for c in (cj, cjp):
-            rel = c[:, None, :] - wxy[pi]  # (P, W, 2)
+        lane_j = self._lane_now
+        walking = ped & (np.hypot(pose[pj, 3], pose[pj, 4]) > 0.2)
+        margin = np.array([self.params[i].margin for i in i_g]) + 0.9 * walking
+        dpsi_base = pose[pj, 2]
+        hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
+        vj_xy = pose[pj, 3:5]
+        for c, kk in list(zip((cj, cjp), kc))[: (2 if ped.any() else 1)]:
+            widx = np.clip(kk[:, None] * 6 + local[None], 0, WIN - 1)  # (P, 13)
+            rel = c[:, None, :] - wxy[pi[:, None], widx]
             d2 = np.einsum("pwk,pwk->pw", rel, rel)
-            d2 = np.where(wvalid[pi], d2, np.inf)
-            k = np.argmin(d2, axis=1)
-            rk = rel[np.arange(len(pi)), k]
+            d2 = np.where(wvalid[pi[:, None], widx], d2, np.inf)
+            kl = np.argmin(d2, axis=1)
+            ar = np.arange(len(pi))
+            k = widx[ar, kl]
+            rk = rel[ar, kl]
             hk = wh[pi, k]
-            t = np.stack([np.cos(hk), np.sin(hk)], -1)
-            lon = np.sum(rk * t, -1)
-            lat = rk[:, 1] * t[:, 0] - rk[:, 0] * t[:, 1]
-            dpsi = pose[pj, 2] - hk
-            hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
+            ct, st = np.cos(hk), np.sin(hk)
+            lon = rk[:, 0] * ct + rk[:, 1] * st
+            lat = rk[:, 1] * ct - rk[:, 0] * st
+            dpsi = dpsi_base - hk
             ext_lat = np.abs(hl_j * np.sin(dpsi)) + np.abs(hw_j * np.cos(dpsi))
             ext_lon = np.abs(hl_j * np.cos(dpsi)) + np.abs(hw_j * np.sin(dpsi))
-            margin = np.array([self.params[i].margin for i in i_g]) + 0.9 * ped
             blocking = np.abs(lat) < size[i_g, 1] / 2 + ext_lat + margin
-            same_lane = (wlane[pi, k] == lane_j[pj]) & (np.abs(lat) < 4.5)
-            blocking |= same_lane
+            blocking |= (wlane[pi, k] == lane_j[pj]) & (np.abs(lat) < 4.5)
             s_ahead = k * STRIDE * DS + lon
             ahead = (s_ahead > -0.2) & ~((k == WIN - 1) & (lon > 1.0))
             gap = s_ahead - size[i_g, 0] / 2 - ext_lon
-            # objects already beside/behind the front are not leaders unless overlapping ahead
             ok = blocking & ahead & (s_ahead + ext_lon > size[i_g, 0] / 2 - 0.5)
             g = np.where(ok, gap, np.inf)
-            vj = np.hypot(pose[pj, 3], pose[pj, 4]) * np.cos(np.arctan2(pose[pj, 4], pose[pj, 3]) - hk)
+            vj = vj_xy[:, 0] * ct + vj_xy[:, 1] * st
             better = g < best_gap
             best_gap = np.where(better, g, best_gap)
             best_v = np.where(better, np.maximum(vj, 0.0) * (~ped), best_v)
@@ -390,7 +434,7 @@ class Sim:
         if off is None:
             return False
         hl = self.size[j][0] / 2
-        return self.s[j] + hl > off - 0.5 and self.s[j] - hl < off + s_conf + 3.0
+        return self.s[j] + hl > off + 0.3 and self.s[j] - hl < off + s_conf + 3.0
 
     def _clear(self, i, lane_c):
         """Whether mover i may enter junction lane `lane_c` now."""
@@ -417,16 +461,13 @@ class Sim:
         v = self.v[i]
         r = self.route[i]
         # desired speed with anticipation of curves / lower limits ahead
-        _, _, _, wvl, wvalid = W
-        dist = np.arange(WIN) * STRIDE * DS
-        vmax = np.sqrt(np.maximum(wvl[r_i] * p.v0_factor, 0.0) ** 2 + 2 * 1.2 * dist)
-        v0 = float(np.min(np.where(wvalid[r_i], vmax, np.inf)))
-        v0 = max(v0, 0.5)
+        v0 = float(self._v0[r_i])
         a_free = p.a * (1 - (v / v0) ** 4)
         a = max(a_free, -3.0)
         if np.isfinite(gap):
             a = min(a, idm(v, v0, gap, v - vlead, p))
         # virtual stops
+        blocked_at = None
         for s_e, kind, pay in r.events:
             d = self._front_dist(i, s_e)
             if d < -0.5 or d > 90.0:
@@ -461,7 +502,9 @@ class Sim:
                             self.stop_time[i] = 0.0
                     stop = self.stopped_at[i] != s_e
             elif kind == "conflict":
-                if self.commit[i] != pay:
+                if blocked_at is not None and blocked_at <= s_e + 0.1:
+                    pass  # stopping anyway (red light, stop sign) -> no commitment
+                elif self.commit[i] != pay:
                     d_commit = v * v / (2 * 2.5) + 4.0
                     if d <= d_commit:
                         if self._clear(i, pay):
@@ -472,6 +515,8 @@ class Sim:
                 stop = True
             if stop:
                 a = min(a, idm(v, v0, d - 0.5, v, p, s0=0.5))
+                if blocked_at is None:
+                    blocked_at = s_e
         return float(np.clip(a, -7.5, p.a))
 
     def _integrate(self, i, a):
@@ -593,7 +638,7 @@ class Sim:
             return
         chain = random_chain(self.net, tgt, self.rng)
         new_r = build_route(self.net, chain, a_lat=self.params[i].a_lat)
-        self.route[i] = new_r
+        self._set_route(i, new_r)
         self.s[i] = s_t
         self.lc[i] = (0.0, float(np.clip(self.rng.uniform(3.5, 5.0), 3.0, 6.0)), d0)
         self.lc_intent[i] = None
