@@ -3,8 +3,8 @@
 The controller maps a plan (future poses in the global frame, 0.1 s apart) to the
 invertible bicycle model's action (acceleration, curvature) for the next step:
 
-* longitudinal: the constant acceleration that covers the plan's along-heading
-  distance to its point `horizon_s` ahead in exactly `horizon_s` seconds,
+* longitudinal: the constant acceleration that covers the along-plan (arc length)
+  distance to the plan point `horizon_s` ahead in exactly `horizon_s` seconds,
   `a = 2 (s - v tau) / tau^2`; position feedback and the speed profile in one term,
   smooth because tau >> dt;
 * lateral: pure pursuit on the plan point at lookahead `L = clip(v * t_look, L_min,
@@ -89,8 +89,19 @@ def track(
     idx = jnp.clip(offset + steps_ahead - 1, 0, horizon - 1)
     tau = (idx - offset + 1).astype(jnp.float32) * config.dt
     tau = jnp.maximum(tau, config.dt)
-    heading = jnp.stack([jnp.cos(yaw0), jnp.sin(yaw0)])
-    s = jnp.dot(plan.xy[idx] - xy0, heading)
+    # Along-plan distance from the vehicle to the target point: arc length of the
+    # plan up to the target minus the vehicle's arc position (projection onto the
+    # segment at its nearest plan point). Exact on curves, unlike a chord.
+    seg = jnp.diff(plan.xy, axis=0)  # (H-1, 2)
+    cum = jnp.concatenate([jnp.zeros((1,)), jnp.cumsum(jnp.linalg.norm(seg, axis=-1))])
+    seg_dir = jnp.concatenate([seg, seg[-1:]], axis=0)
+    seg_dir = seg_dir / jnp.maximum(
+        jnp.linalg.norm(seg_dir, axis=-1, keepdims=True), 1e-6
+    )
+    d_plan = jnp.sum((plan.xy - xy0) ** 2, axis=-1)
+    near = jnp.argmin(d_plan)
+    s_vehicle = cum[near] + jnp.dot(xy0 - plan.xy[near], seg_dir[near])
+    s = cum[idx] - s_vehicle
     accel = 2.0 * (s - speed * tau) / tau**2
 
     # Pure pursuit on the first remaining plan point at least L away.
