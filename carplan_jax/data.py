@@ -260,3 +260,416 @@ def expand_paths(pattern: str) -> list[str]:
     if not paths:
         raise DataError(f"no readable data files match {pattern!r}")
     return paths
+
+
+# ----------------------------------------------------------------------------
+# CarPLAN samples: scenarios -> (features, targets).
+
+
+def _tree_index(tree: Any, i: int | np.ndarray) -> Any:
+    return jax.tree.map(lambda x: np.asarray(x)[i], tree)
+
+
+def _cpu_device():
+    try:
+        return jax.devices("cpu")[0]
+    except RuntimeError:
+        return None
+
+
+class SampleBuilder:
+    """Turns unbatched `SimulatorState`s into a stacked numpy `types.Batch`.
+
+    Reference lines are built on the host (numpy) once per scenario; then the
+    jittable `features.build_batch_item` runs vmapped over fixed-size chunks on
+    the CPU device (one compilation per chunk size).
+    """
+
+    def __init__(self, feature_config: Any, chunk: int = 32):
+        from carplan_jax import features as _features  # noqa: PLC0415
+
+        self.config = feature_config
+        self.chunk = chunk
+        self._fn = jax.jit(
+            jax.vmap(lambda s, r: _features.build_batch_item(s, r, feature_config))
+        )
+
+    def __call__(self, states: Sequence[Any]) -> Any:
+        from carplan_jax import reference_lines as _ref  # noqa: PLC0415
+
+        if not states:
+            raise DataError("no scenarios to build samples from")
+        parts = []
+        for lo in range(0, len(states), self.chunk):
+            chunk = list(states[lo : lo + self.chunk])
+            n = len(chunk)
+            refs = [_ref.build_reference_lines(s, self.config) for s in chunk]
+            size = self.chunk if len(states) > self.chunk else n
+            chunk += [chunk[-1]] * (size - n)
+            refs += [refs[-1]] * (size - n)
+            st, rl = stack(chunk), stack(refs)
+            dev = _cpu_device()
+            if dev is not None:
+                st, rl = jax.device_put((st, rl), dev)
+            out = jax.device_get(self._fn(st, rl))
+            parts.append(jax.tree.map(lambda x, n=n: np.asarray(x)[:n], out))
+        return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+
+
+def _generate_one(args: tuple[str, int, Any]):
+    """Worker: one synthetic scenario as flat numpy arrays (None if it failed)."""
+    from waymax_lite import synthetic  # noqa: PLC0415
+
+    split, index, cfg = args
+    try:
+        flat, _ = synthetic.generate_flat(split, index, cfg)
+    except synthetic.GenerationError:
+        return None
+    return flat
+
+
+def generate_states(
+    indices: Sequence[int],
+    synthetic_config: Any = None,
+    split: str = TRAIN_SPLIT,
+    num_workers: int = 0,
+) -> list[Any]:
+    """Synthetic scenarios `indices` of `split` as unbatched states.
+
+    Scenes the generator rejects (`GenerationError`) are skipped, so the result
+    may be shorter than `indices` (deterministically so).
+
+    Raises:
+      DataError: when asked for the benchmark split.
+    """
+    from waymax_lite import synthetic  # noqa: PLC0415
+
+    if split == BENCHMARK_SPLIT:
+        raise DataError(f"training data must never use the benchmark split {split!r}")
+    cfg = synthetic.SyntheticConfig() if synthetic_config is None else synthetic_config
+    jobs = [(split, int(i), cfg) for i in indices]
+    if num_workers > 0 and len(jobs) > 1:
+        import concurrent.futures as cf  # noqa: PLC0415
+        import multiprocessing as mp  # noqa: PLC0415
+
+        ctx = mp.get_context("spawn")
+        with cf.ProcessPoolExecutor(num_workers, mp_context=ctx) as ex:
+            flats = list(ex.map(_generate_one, jobs, chunksize=8))
+    else:
+        flats = [_generate_one(j) for j in jobs]
+    return [synthetic.state_from_flat(f) for f in flats if f is not None]
+
+
+def _unstack_states(batched: Any) -> list[Any]:
+    n = int(np.shape(batched.timestep)[0])
+    return [_tree_index(batched, i) for i in range(n)]
+
+
+def load_shard_states(pattern: str) -> list[Any]:
+    """All scenarios of the shards matching `pattern` (sorted file order)."""
+    from waymax_lite import io  # noqa: PLC0415
+
+    states = []
+    for path in expand_paths(pattern):
+        try:
+            batched, _ = io.read_shard(path)
+        except (OSError, ValueError) as e:
+            raise DataError(f"cannot read shard {path}: {e}") from e
+        states.extend(_unstack_states(batched))
+    return states
+
+
+def load_womd_states(pattern: str, dataset_config: Any = None) -> list[Any]:
+    """All scenarios of the WOMD TFRecords matching `pattern`."""
+    from waymax_lite import io  # noqa: PLC0415
+    from waymax_lite.config import DatasetConfig  # noqa: PLC0415
+
+    expand_paths(pattern)  # a clear error for a glob that matches nothing
+    cfg = DatasetConfig() if dataset_config is None else dataset_config
+    try:
+        return list(io.load_womd(pattern.split(","), cfg))
+    except (OSError, ValueError) as e:
+        raise DataError(f"cannot read WOMD data {pattern!r}: {e}") from e
+
+
+@dataclasses.dataclass
+class SampleTable:
+    """A finite set of ready samples: a `types.Batch` of numpy arrays `[N, ...]`."""
+
+    samples: Any
+
+    def __len__(self) -> int:
+        return int(np.shape(jax.tree.leaves(self.samples)[0])[0])
+
+    def take(self, indices: np.ndarray) -> Any:
+        """The samples at `indices` stacked as a batch `[len(indices), ...]`."""
+        return _tree_index(self.samples, np.asarray(indices))
+
+
+def save_table(path: str, table: SampleTable) -> None:
+    """Writes a sample table as one `.npz` (atomically)."""
+    import os  # noqa: PLC0415
+
+    flat = {
+        jax.tree_util.keystr(kp): np.asarray(v)
+        for kp, v in jax.tree_util.tree_leaves_with_path(table.samples)
+    }
+    tmp = f"{path}.tmp.npz"
+    np.savez(tmp, **flat)
+    os.replace(tmp, path)
+
+
+def load_table(path: str, like: Any) -> SampleTable:
+    """Reads `save_table` output into the structure of `like` (a sample batch)."""
+    with np.load(path) as npz:
+        leaves = [
+            npz[jax.tree_util.keystr(kp)]
+            for kp, _ in jax.tree_util.tree_leaves_with_path(like)
+        ]
+    return SampleTable(jax.tree.unflatten(jax.tree.structure(like), leaves))
+
+
+# ----------------------------------------------------------------------------
+# Train / validation streams of a run.
+
+
+def _cache_path(cache_dir: str, kind: str, key: dict[str, Any]) -> str:
+    import hashlib  # noqa: PLC0415
+    import json  # noqa: PLC0415
+    import os  # noqa: PLC0415
+
+    root = os.path.expanduser(cache_dir or "~/.cache/carplan_jax")
+    os.makedirs(root, exist_ok=True)
+    digest = hashlib.sha256(
+        json.dumps(key, sort_keys=True, default=str).encode()
+    ).hexdigest()[:16]
+    return os.path.join(root, f"{kind}-{digest}.npz")
+
+
+def _table(
+    kind: str,
+    key: dict[str, Any],
+    load_states: Callable[[], list[Any]],
+    builder: SampleBuilder,
+    cache_dir: str | None,
+) -> SampleTable:
+    """Builds (or reads from the cache) the sample table of a finite source."""
+    import os  # noqa: PLC0415
+
+    path = None
+    if cache_dir is not None:
+        key = {**key, "features": dataclasses.asdict(builder.config)}
+        path = _cache_path(cache_dir, kind, key)
+    if path is not None and os.path.exists(path):
+        try:
+            return load_table(path, _structure_like(builder))
+        except (OSError, KeyError, ValueError):
+            pass  # unreadable cache: rebuild
+    states = load_states()
+    if not states:
+        raise DataError(f"the {kind} data source holds no usable scenarios")
+    table = SampleTable(builder(states))
+    if path is not None:
+        save_table(path, table)
+    return table
+
+
+def _structure_like(builder: SampleBuilder) -> Any:
+    """A `types.Batch` with the field structure of one sample (for cache reads)."""
+    from carplan_jax import features as _features  # noqa: PLC0415
+    from carplan_jax import types  # noqa: PLC0415
+
+    fc = builder.config
+    return types.Batch(
+        features=_features.dummy_features(fc), targets=_dummy_targets(fc)
+    )
+
+
+def _dummy_targets(fc: Any) -> Any:
+    from carplan_jax import types  # noqa: PLC0415
+
+    t, na, m, r = fc.num_future, fc.num_agents, fc.num_polylines, fc.num_ref_lines
+    z = np.zeros
+    return types.Targets(
+        av_future=z((t, 5)),
+        av_future_valid=z((t,), bool),
+        agent_future=z((na, t, 5)),
+        agent_future_valid=z((na, t), bool),
+        disp_agent=z((na, t, 2)),
+        disp_agent_valid=z((na, t), bool),
+        disp_map=z((m, t, 2)),
+        disp_map_valid=z((m, t), bool),
+        ref_projection=z((r, 2)),
+    )
+
+
+@dataclasses.dataclass
+class RunData:
+    """The train and validation streams of one run (built by `make_run_data`).
+
+    Attributes:
+      train_batches: `train_batches(start_step)` -> endless iterator of this
+        host's batches for steps `start_step, start_step + 1, ...`.
+      eval_batches: `eval_batches()` -> list of `(batch, valid [B])` covering the
+        fixed held-out set (built once, then reused).
+      num_train: size of a finite training set (None: endless fresh scenes).
+    """
+
+    train_batches: Callable[[int], Iterator[Any]]
+    eval_batches: Callable[[], list[tuple[Any, np.ndarray]]]
+    num_train: int | None
+
+
+def make_run_data(
+    train_config: Any,
+    feature_config: Any,
+    *,
+    synthetic_config: Any = None,
+    dataset_config: Any = None,
+    cache_dir: str | None = "",
+    process_index: int | None = None,
+    process_count: int | None = None,
+) -> RunData:
+    """Builds the train/validation streams described by a `train.TrainConfig`.
+
+    * `synthetic` with `synthetic_pool > 0`: a fixed pool of train-split scenes
+      `[HOLDOUT_SIZE, HOLDOUT_SIZE + pool)` is generated once (cached on disk as
+      ready samples), then shuffled every epoch; with `synthetic_pool == 0`
+      every step generates fresh scenes (slow: generation dominates).
+      Validation: train-split scenes `[0, eval_size)`, never trained on.
+    * `shards` / `womd`: the files of `data_path` (loaded once, cached as
+      samples); validation from `eval_data_path`, or else the first `eval_size`
+      scenes of `data_path`, which training then skips.
+
+    Args:
+      train_config: a `train.TrainConfig`.
+      feature_config: the `FeatureConfig` of the model.
+      synthetic_config: `waymax_lite.synthetic.SyntheticConfig` (default one).
+      dataset_config: `waymax_lite.config.DatasetConfig` for WOMD (default one).
+      cache_dir: where ready sample tables are cached ('' = ~/.cache/carplan_jax,
+        None = no cache).
+      process_index, process_count: this host's slice (default: jax's).
+
+    Returns:
+      A `RunData`.
+    """
+    tc = train_config
+    builder = SampleBuilder(feature_config)
+    workers = max(int(getattr(tc, "num_workers", 1)), 1)
+    procs = workers if workers > 1 else 0
+    eval_n = tc.eval_size
+    ebs = max(min(tc.eval_batch_size, eval_n), 1)
+    if eval_n:  # whole batches only
+        eval_n = -(-eval_n // ebs) * ebs
+    eval_table: SampleTable | None = None
+    train_table: SampleTable | None = None
+    syn_key = {"synthetic": repr(synthetic_config)}
+
+    if tc.data_source == "synthetic":
+        pool = int(getattr(tc, "synthetic_pool", 0))
+
+        def eval_states():
+            return generate_states(range(eval_n), synthetic_config, num_workers=procs)
+
+        if pool > 0:
+            train_table = _table(
+                "synthetic-train",
+                {**syn_key, "lo": HOLDOUT_SIZE, "n": pool},
+                lambda: generate_states(
+                    range(HOLDOUT_SIZE, HOLDOUT_SIZE + pool),
+                    synthetic_config,
+                    num_workers=procs,
+                ),
+                builder,
+                cache_dir,
+            )
+        eval_source = ("synthetic-holdout", {**syn_key, "n": eval_n}, eval_states)
+    else:
+        if tc.data_source == "shards":
+            load = load_shard_states
+        else:
+            load = lambda p: load_womd_states(p, dataset_config)  # noqa: E731
+        all_states: list[Any] | None = None
+
+        def states_of_data_path():
+            nonlocal all_states
+            if all_states is None:
+                all_states = load(tc.data_path)
+            return all_states
+
+        skip = 0 if tc.eval_data_path else eval_n
+        key = {"path": tc.data_path, "files": _file_stamps(tc.data_path), "skip": skip}
+        train_table = _table(
+            f"{tc.data_source}-train",
+            key,
+            lambda: states_of_data_path()[skip:],
+            builder,
+            cache_dir,
+        )
+        if tc.eval_data_path:
+            ekey = {"path": tc.eval_data_path, "files": _file_stamps(tc.eval_data_path)}
+            eval_source = (
+                f"{tc.data_source}-val",
+                {**ekey, "n": eval_n},
+                lambda: load(tc.eval_data_path)[:eval_n],
+            )
+        else:
+            eval_source = (
+                f"{tc.data_source}-holdout",
+                {**key, "n": eval_n},
+                lambda: states_of_data_path()[:eval_n],
+            )
+
+    def train_batches(start_step: int) -> Iterator[Any]:
+        step = start_step
+        n = None if train_table is None else len(train_table)
+        while True:
+            idx = global_indices(
+                step, tc.batch_size, seed=tc.seed, num_examples=n, shuffle=tc.shuffle
+            )
+            idx = host_slice(idx, process_index, process_count)
+            if train_table is not None:
+                yield train_table.take(idx)
+            else:
+                states = generate_states(idx, synthetic_config, num_workers=procs)
+                while len(states) < len(idx):  # replace rejected scenes
+                    states += states[: len(idx) - len(states)]
+                yield builder(states)
+            step += 1
+
+    def eval_batches() -> list[tuple[Any, np.ndarray]]:
+        nonlocal eval_table
+        if eval_n == 0:
+            return []
+        if eval_table is None:
+            kind, key, load_eval = eval_source
+            eval_table = _table(kind, key, load_eval, builder, cache_dir)
+        n = len(eval_table)
+        bs = ebs
+        out = []
+        for lo in range(0, n, bs):
+            idx = np.arange(lo, min(lo + bs, n))
+            valid = np.ones(bs, bool)
+            if len(idx) < bs:  # pad by repeating the last scene (masked out)
+                valid[len(idx) :] = False
+                idx = np.concatenate([idx, np.full(bs - len(idx), idx[-1])])
+            idx = host_slice(idx, process_index, process_count)
+            valid = host_slice(valid, process_index, process_count)
+            out.append((eval_table.take(idx), valid))
+        return out
+
+    return RunData(
+        train_batches=train_batches,
+        eval_batches=eval_batches,
+        num_train=None if train_table is None else len(train_table),
+    )
+
+
+def _file_stamps(pattern: str) -> list[tuple[str, int, float]]:
+    import os  # noqa: PLC0415
+
+    out = []
+    for p in expand_paths(pattern):
+        st = os.stat(p)
+        out.append((os.path.abspath(p), st.st_size, st.st_mtime))
+    return out

@@ -63,9 +63,14 @@ class TrainConfig:
       data_path: glob(s), comma-separated, of shard/WOMD files (train).
       eval_data_path: glob of validation files for 'shards'/'womd' (default:
         the first `eval_size` scenes of `data_path`, which training then skips).
+      synthetic_pool: 'synthetic' source: size of the fixed pool of generated
+        train-split scenes trained on for many epochs (generated once and
+        cached as ready samples); 0 generates fresh scenes every step (exact
+        but generation-bound: ~0.3 s per scene on one core).
+      cache_dir: where ready sample tables are cached ('' = ~/.cache/carplan_jax).
       shuffle: shuffle finite sources every epoch.
       prefetch: batches prepared ahead on the background thread.
-      num_workers: threads building samples inside one batch (1 = serial).
+      num_workers: processes generating synthetic scenes (1 = in-process).
       export_policy: write the policy-only params to `workdir/policy` at the end.
     """
 
@@ -83,6 +88,8 @@ class TrainConfig:
     data_source: str = "synthetic"
     data_path: str = ""
     eval_data_path: str = ""
+    synthetic_pool: int = 2048
+    cache_dir: str = ""
     shuffle: bool = True
     prefetch: int = 4
     num_workers: int = 1
@@ -95,7 +102,13 @@ class TrainConfig:
                 raise ValueError(
                     f"TrainConfig.{name} must be a positive int, got {value!r}"
                 )
-        for name in ("eval_every", "ckpt_every", "keep_best", "eval_size"):
+        for name in (
+            "eval_every",
+            "ckpt_every",
+            "keep_best",
+            "eval_size",
+            "synthetic_pool",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0")
         if self.eval_batch_size < 1 or self.prefetch < 1 or self.num_workers < 1:
@@ -287,7 +300,14 @@ def maybe_initialize_distributed() -> bool:
 def make_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
     """A 1-D `('data',)` mesh over all (or the first `num_devices`) devices."""
     n = jax.device_count() if num_devices is None else num_devices
-    return jax.make_mesh((n,), ("data",), devices=jax.devices()[:n])
+    # Auto axes: XLA propagates the batch sharding (no sharding-in-types rules
+    # for the model code to satisfy).
+    return jax.make_mesh(
+        (n,),
+        ("data",),
+        axis_types=(jax.sharding.AxisType.Auto,),
+        devices=jax.devices()[:n],
+    )
 
 
 def batch_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
@@ -353,11 +373,116 @@ class Task:
     export_params: Callable[[Any], Any] = lambda params: params
 
 
-def make_task(config: Any) -> Task:
-    """The CarPLAN task: policy + DispHead params, `losses.compute_loss`, data."""
-    from carplan_jax import carplan_task  # noqa: PLC0415 (imports the model lazily)
+def open_loop_metrics(params: Any, batch: Any, config: Any) -> dict[str, Any]:
+    """Per-example open-loop validation metrics of the CarPLAN policy.
 
-    return carplan_task.make_task(config)
+    Args:
+      params: training params `{'policy', 'disp_head', ...}`.
+      batch: a `types.Batch` `(B, ...)`.
+      config: the experiment config.
+
+    Returns:
+      `{name: (value [B], weight [B])}`: `ade` / `fde` of the selected plan vs
+      the logged AV future, `min_ade` over all valid candidates (the fallback
+      when a scene has no reference line), `score_acc` (the top-scored candidate
+      is PLUTO's target mode; weight 0 without a target), every deterministic
+      loss term (`disp` = L_disp, ...), and MoE expert-load statistics
+      (`moe_load_max` / `moe_load_min`: the busiest / idlest expert's share of
+      routed assignments times E, 1 = balanced; `moe_entropy`: mean router
+      entropy).
+    """
+    from carplan_jax import losses, policy  # noqa: PLC0415
+
+    f, tg = batch.features, batch.targets
+    out, _ = policy.apply_net(params["policy"], f, config, deterministic=True)
+    gt = tg.av_future[..., :2]  # [B, T, 2]
+    valid = tg.av_future_valid  # [B, T]
+    n_valid = jnp.maximum(valid.sum(-1), 1)
+    has_future = valid.any(-1).astype(jnp.float32)
+    ones = jnp.ones_like(has_future)
+
+    chosen = policy.select(out)  # [B, T, 5]
+    err = jnp.linalg.norm(chosen[..., :2] - gt, axis=-1)
+    ade = jnp.sum(err * valid, -1) / n_valid
+    last = jnp.argmax(jnp.where(valid, jnp.arange(valid.shape[-1]), -1), -1)
+    fde = jnp.take_along_axis(err, last[:, None], -1)[:, 0]
+
+    mode_err = jnp.linalg.norm(out.trajectories[..., :2] - gt[:, None, None], axis=-1)
+    mode_ade = jnp.sum(mode_err * valid[:, None, None], -1) / n_valid[:, None, None]
+    mode_ade = jnp.where(out.mode_valid, mode_ade, jnp.inf).reshape(ade.shape[0], -1)
+    fb_err = jnp.linalg.norm(out.ref_free[..., :2] - gt, axis=-1)
+    fb_ade = jnp.sum(fb_err * valid, -1) / n_valid
+    min_ade = jnp.where(out.has_reference, mode_ade.min(-1), fb_ade)
+
+    r_star, k_star, has_target = losses.target_mode(tg, f, config)
+    r, k = out.logits.shape[-2:]
+    best = jnp.argmax(out.logits.reshape(-1, r * k), -1)
+    score_acc = (best == r_star * k + k_star).astype(jnp.float32)
+
+    metrics = {
+        "ade": (ade, has_future),
+        "fde": (fde, has_future),
+        "min_ade": (min_ade, has_future),
+        "score_acc": (score_acc, has_target.astype(jnp.float32)),
+    }
+    _, terms = losses.compute_loss(
+        params, batch, jax.random.key(0), config, deterministic=True
+    )
+    for name, value in terms.items():
+        if name in ("plan_ade", "mode_acc", "has_reference"):
+            continue
+        metrics[name] = (jnp.broadcast_to(value, ade.shape), ones)
+    metrics.update(_expert_load(out, ones))
+    return metrics
+
+
+def _expert_load(out: Any, ones: jax.Array) -> dict[str, Any]:
+    probs, sel = out.router_probs, out.router_selected  # [B, L, R, K, E]
+    if probs.ndim < 5 or probs.shape[1] == 0 or probs.shape[-1] == 0:
+        return {}
+    tok = out.mode_valid[:, None, :, :, None].astype(jnp.float32)  # [B,1,R,K,1]
+    e = probs.shape[-1]
+    # Batch-level loads (per layer), broadcast per example.
+    counts = jnp.sum(sel * tok, axis=(0, 2, 3))  # [L, E]
+    share = counts / jnp.maximum(counts.sum(-1, keepdims=True), 1.0) * e
+    ent = -jnp.sum(probs * jnp.log(jnp.maximum(probs, 1e-9)), -1)  # [B,L,R,K]
+    ent = jnp.sum(ent * tok[..., 0]) / jnp.maximum(tok.sum() * probs.shape[1], 1.0)
+    b = ones.shape
+    return {
+        "moe_load_max": (jnp.broadcast_to(share.max(-1).mean(), b), ones),
+        "moe_load_min": (jnp.broadcast_to(share.min(-1).mean(), b), ones),
+        "moe_entropy": (jnp.broadcast_to(ent, b), ones),
+    }
+
+
+def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
+    """The CarPLAN task: `policy.init_train` params, `losses.compute_loss`, data.
+
+    Args:
+      config: the experiment config.
+      cache_dir: overrides `train.cache_dir` (None: use the config's).
+    """
+    from carplan_jax import losses, policy  # noqa: PLC0415
+
+    tcfg = train_config(config)
+    run_data = data.make_run_data(
+        tcfg,
+        config.features,
+        cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
+    )
+
+    def loss_fn(params, batch, key):
+        loss, metrics = losses.compute_loss(params, batch, key, config)
+        return loss, {k: v for k, v in metrics.items() if k != "loss"}
+
+    return Task(
+        init_params=lambda key: policy.init_train(key, config),
+        loss_fn=loss_fn,
+        eval_fn=lambda params, batch: open_loop_metrics(params, batch, config),
+        train_batches=run_data.train_batches,
+        eval_batches=run_data.eval_batches,
+        export_params=lambda params: params["policy"],
+    )
 
 
 # ----------------------------------------------------------------------------
@@ -416,17 +541,26 @@ def _dump_nonfinite(
 def evaluate(
     eval_step: Callable, params: Any, batches: Iterable[tuple[Any, np.ndarray]], mesh
 ) -> dict[str, float]:
-    """Masked means of per-example validation metrics over the held-out set."""
+    """Weighted means of per-example validation metrics over the held-out set.
+
+    `eval_step(params, batch)` returns `{name: values [B]}` or
+    `{name: (values [B], weights [B])}`; padded examples (valid False) count 0.
+    """
     sums: dict[str, float] = {}
-    count = 0.0
+    weights: dict[str, float] = {}
     for batch, valid in batches:
-        out = eval_step(params, shard_batch(batch, mesh))
-        out = jax.device_get(out)
-        w = np.asarray(valid, np.float64)
+        out = jax.device_get(eval_step(params, shard_batch(batch, mesh)))
+        v_mask = np.asarray(valid, np.float64)
         for k, v in out.items():
-            sums[k] = sums.get(k, 0.0) + float(np.sum(np.asarray(v, np.float64) * w))
-        count += float(w.sum())
-    return {f"val/{k}": v / max(count, 1.0) for k, v in sums.items()}
+            values, w = v if isinstance(v, tuple) else (v, 1.0)
+            w = np.broadcast_to(np.asarray(w, np.float64), v_mask.shape) * v_mask
+            values = np.asarray(values, np.float64)
+            sums[k] = sums.get(k, 0.0) + float(np.sum(np.where(w > 0, values, 0) * w))
+            weights[k] = weights.get(k, 0.0) + float(w.sum())
+    return {
+        f"val/{k}": (sums[k] / weights[k]) if weights[k] > 0 else float("nan")
+        for k in sums
+    }
 
 
 # ----------------------------------------------------------------------------
