@@ -90,6 +90,35 @@ def bezier(p0, h0, p1, h1, k0, k1, n=64) -> np.ndarray:
     )
 
 
+def turn_connector(p0, h0, p1, h1, radius):
+    """Line - circular arc - line from `p0` (heading h0) to `p1` (heading h1).
+
+    The arc radius is `radius`, reduced when the two straight legs are too short.
+    Returns None when the headings are (anti-)parallel.
+    """
+    u0 = np.array([np.cos(h0), np.sin(h0)])
+    u1 = np.array([np.cos(h1), np.sin(h1)])
+    x = _line_intersection(np.asarray(p0, float), u0, np.asarray(p1, float), u1)
+    if x is None:
+        return None
+    a = np.dot(x - p0, u0)
+    b = np.dot(p1 - x, u1)
+    if a <= 0 or b <= 0:
+        return None
+    delta = float(wrap(h1 - h0))
+    tan = np.tan(abs(delta) / 2)
+    r = min(radius, a / tan, b / tan)
+    t = r * tan
+    q0 = x - t * u0
+    sgn = np.sign(delta)
+    c = q0 + sgn * r * np.array([-u0[1], u0[0]])
+    a0 = np.arctan2(q0[1] - c[1], q0[0] - c[0])
+    n_arc = max(int(abs(delta) * r / 0.25), 4)
+    ang = a0 + np.linspace(0, delta, n_arc)
+    arc = c + r * np.stack([np.cos(ang), np.sin(ang)], -1)
+    return np.concatenate([np.asarray(p0, float)[None], arc, np.asarray(p1, float)[None]])
+
+
 def _line_intersection(p, u, q, v):
     """Intersection of lines p + a u and q + b v (None when parallel)."""
     m = np.array([[u[0], -v[0]], [u[1], -v[1]]])
@@ -584,18 +613,31 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
             a0 = np.arctan2(le[-1, 1], le[-1, 0])
             a1 = np.arctan2(re[0, 1], re[0, 0])
             da = (a1 - a0) % (2 * np.pi)
-            t = np.linspace(0, da, max(int(da * r_out / 0.5), 2))
+            f = 6.0  # fillet size [m] at both kerb corners
+            fa = f / r_out
+            t = np.linspace(fa, da - fa, max(int(da * r_out / 0.5), 2))
             mid = np.stack([r_out * np.cos(a0 + t), r_out * np.sin(a0 + t)], -1)
+            tq = np.linspace(0, 1, 16)[:, None]
+            a_in = le[-1] + f * u[i]  # back along arm i's edge
+            fil0 = (1 - tq) ** 2 * a_in + 2 * (1 - tq) * tq * le[-1] + tq**2 * mid[0]
+            b_out = re[0] + f * u[j]
+            fil1 = (1 - tq) ** 2 * mid[-1] + 2 * (1 - tq) * tq * re[0] + tq**2 * b_out
+            k_le = int(np.argmin(np.linalg.norm(le - a_in, axis=1)))
+            k_re = int(np.argmin(np.linalg.norm(re - b_out, axis=1)))
+            le = le[: k_le + 1]
+            re = re[k_re:]
+            mid = np.concatenate([fil0[1:-1], mid, fil1[1:-1]])
         else:
             A, B = le[-1], re[0]
             C = _line_intersection(A, -u[i], B, u[j])
             gap = (ang[j] - ang[i]) % (2 * np.pi)
-            if C is None or gap > np.deg2rad(165):
+            mid = None
+            if C is not None and gap <= np.deg2rad(165):
+                dk = abs(float(wrap(ang[j] - ang[i] - np.pi)))
+                mid = turn_connector(A, ang[i] + np.pi, B, ang[j], corner_r / np.tan(dk / 2))
+            if mid is None:
                 mid = np.stack([A, B])
-            else:
-                t = np.linspace(0, 1, 40)[:, None]
-                mid = (1 - t) ** 2 * A + 2 * (1 - t) * t * C + t**2 * B
-        b.edge(np.concatenate([le, mid[1:-1], re]))
+        b.edge(np.concatenate([le, mid[1:-1] if layout != "roundabout" else mid, re]))
         # Sidewalk corner.
     if layout == "roundabout":
         t = np.linspace(0, -2 * np.pi, int(2 * np.pi * r_in / 0.5) + 1)
@@ -639,7 +681,14 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                         k0 = k1 = chord / 3
                     else:
                         k0 = k1 = 0.42 * chord
-                    xy = bezier(p0, h0, p1, h1, k0, k1, n=80)
+                    xy = None
+                    if mv in ("left", "right"):
+                        margin = w_l[i] - (len(ins) - 0.5) * lane_w if mv == "right" else 0.0
+                        dk = abs(float(wrap(h1 - h0)))
+                        rad = corner_r / np.tan(dk / 2) + margin if mv == "right" else 1e3
+                        xy = turn_connector(p0, h0, p1, h1, rad)
+                    if xy is None:
+                        xy = bezier(p0, h0, p1, h1, k0, k1, n=80)
                     if np.abs(curvature(resample(xy, 1.0))).max() > 0.28:
                         continue
                     prio = 2

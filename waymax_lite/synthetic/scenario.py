@@ -12,13 +12,13 @@ from waymax_lite.synthetic import expert, roads, splits, traffic
 
 NUM_T = datatypes.NUM_TIMESTEPS
 DEFAULT_LAYOUT_WEIGHTS = (
-    ("straight", 0.16),
-    ("curve", 0.12),
+    ("straight", 0.12),
+    ("curve", 0.10),
     ("s_bend", 0.08),
-    ("merge", 0.10),
-    ("four_way", 0.24),
-    ("t_junction", 0.15),
-    ("roundabout", 0.15),
+    ("merge", 0.08),
+    ("four_way", 0.27),
+    ("t_junction", 0.18),
+    ("roundabout", 0.17),
 )
 
 
@@ -86,6 +86,11 @@ class ScenarioInfo:
     network: roads.RoadNetwork = dataclasses.field(repr=False, default=None)
 
 
+import collections  # noqa: E402
+
+_FAILS = collections.Counter()  # re-draw reasons (diagnostics only)
+
+
 class GenerationError(RuntimeError):
     pass
 
@@ -133,7 +138,7 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
             sg = net.signal
             period = sg["green"] + sg["yellow"] + sg["all_red"]
             cycle = period * sg["groups"]
-            x = float(rng.uniform(-6.0, sg["green"]))
+            x = float(rng.uniform(-25.0, sg["green"]))
             # phase time of the SDC's group at log start t=0
             sg["offset"] = float((x + groups[0] * period) % cycle)
     side = expert.lane_change_intent(net, lanes[0], rng)
@@ -384,8 +389,11 @@ def _choose_layout(rng, cfg):
 
 
 def _simulate(split, index, attempt, cfg):
+    # The layout is drawn from the attempt-0 stream so re-draws keep the layout mix.
+    layout = _choose_layout(splits.scenario_rng(split, index, 0), cfg)
     rng = splits.scenario_rng(split, index, attempt)
-    layout = _choose_layout(rng, cfg)
+    if attempt == 0:
+        _choose_layout(rng, cfg)
     net = roads.build_network(layout, rng)
     t0 = -cfg.warmup_steps * traffic.DT
     sim = traffic.Sim(net, rng, t0)
@@ -449,12 +457,14 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
         x, y, yaw, vx, vy, valid, size = _log_arrays(sim, sdc, cfg)
         if not valid[sdc].all():
             last_err = "sdc left the map"
+            _FAILS[last_err] += 1
             continue
         rg = build_roadgraph(net, cfg.max_num_rg_points)
         edges = _edge_arrays(rg)
         off, _ = _offroad_steps(x, y, yaw, size, valid, edges, sdc)
         if off.any():
             last_err = "sdc offroad"
+            _FAILS[last_err] += 1
             continue
         n = len(sim.kind)
         otype = np.array(sim.otype)
@@ -473,6 +483,7 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
         pairs = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
         if len(pairs) and (pairs[:, 1:] == sdc).any() and attempt < cfg.max_attempts - 1:
             last_err = "sdc overlap"
+            _FAILS[last_err] += 1
             continue
         dropped_ov = 0
         while len(pairs):
