@@ -1,9 +1,28 @@
 """waymax_lite: a pure-JAX closed-loop driving simulator in the style of Waymax.
 
-Public API (grows as modules land): datatypes, geometry, config.
+Modules (import them, not names): `datatypes` (the state pytrees), `geometry`,
+`config` (dataset capacities), `io` (WOMD readers without TensorFlow, shards),
+`dynamics`, `simulator` (reset/step), `agents` (sim agents and SDC actors),
+`metrics`, `evaluation` (LatentDriver episode aggregation), `rollout` (the scan),
+`runner` (batched evaluation), `controller` (plan tracking), `viz` (pictures),
+`synthetic` (the embedded procedural dataset, imported on demand).
 """
 
-from waymax_lite import config, datatypes, geometry
+from waymax_lite import (
+    agents,
+    config,
+    controller,
+    datatypes,
+    dynamics,
+    evaluation,
+    geometry,
+    io,
+    metrics,
+    rollout,
+    runner,
+    simulator,
+    viz,
+)
 from waymax_lite.config import DatasetConfig
 from waymax_lite.datatypes import (
     Action,
@@ -26,7 +45,17 @@ __all__ = [
     "TrafficLights",
     "Trajectory",
     "TrajectoryUpdate",
+    "agents",
     "config",
+    "controller",
     "datatypes",
+    "dynamics",
+    "evaluation",
     "geometry",
+    "io",
+    "metrics",
+    "rollout",
+    "runner",
+    "simulator",
+    "viz",
 ]

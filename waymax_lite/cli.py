@@ -34,7 +34,7 @@ def iter_scenarios(
 
         split = "synthetic-val" if data == SYNTHETIC_PREFIX else data
         cfg = synthetic.SyntheticConfig()
-        size = synthetic.split_size(split)
+        size = synthetic.get_split(split).size
         count = size if num is None else num if size is None else min(num, size)
         if count is None:
             raise ValueError(f"split {split!r} is unbounded: pass --num")
@@ -55,7 +55,7 @@ def _count(data: str, num: int | None) -> int | None:
         from waymax_lite import synthetic
 
         split = "synthetic-val" if data == SYNTHETIC_PREFIX else data
-        size = synthetic.split_size(split)
+        size = synthetic.get_split(split).size
         return num if size is None else size if num is None else min(num, size)
     return num
 
@@ -69,12 +69,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"error: unknown policy {p!r}; choose from {runner.BUILTIN_POLICIES}")
             return 2
     modes = ["idm", "log"] if args.agents == "both" else [args.agents]
+    # Synthetic scenes are small: generate them once for every policy and mode.
+    # WOMD scenes are streamed from disk again for each run.
+    if args.data.startswith(SYNTHETIC_PREFIX):
+        cached = list(iter_scenarios(args.data, args.num))
+        source = lambda: iter(cached)
+    else:
+        source = lambda: iter_scenarios(args.data, args.num)
     rows, payload = {}, {"data": args.data, "num": args.num, "runs": []}
     for mode in modes:
         cfg = rollout.RolloutConfig(agents=mode)
         for policy in policies:
             result = runner.evaluate_policy(
-                iter_scenarios(args.data, args.num),
+                source(),
                 runner.builtin_sdc_actor(policy),
                 cfg,
                 batch_size=args.batch_size,
