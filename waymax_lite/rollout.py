@@ -176,14 +176,20 @@ def rollout(
 
 
 def make_batched_rollout(
-    sdc_actor: _agents.Actor, config: RolloutConfig = RolloutConfig()
+    sdc_actor: _agents.Actor,
+    config: RolloutConfig = RolloutConfig(),
+    params_in_axes: Any = None,
 ) -> Callable[[Any, datatypes.SimulatorState, jax.Array], RolloutOutput]:
     """Returns `jit(vmap(rollout))`: `fn(params, states (B, ...), rngs (B,))`.
 
-    Params are shared across the batch; each scenario gets its own key.
+    Args:
+      sdc_actor: the SDC actor.
+      config: rollout settings.
+      params_in_axes: vmap axes of `params` (a pytree prefix): None = shared by
+        the batch; e.g. `(None, 0)` for `(model_params, per_scenario_params)`.
     """
 
     def one(params, scenario, rng):
         return rollout(scenario, sdc_actor, config, params, rng)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
+    return jax.jit(jax.vmap(one, in_axes=(params_in_axes, 0, 0)))

@@ -92,6 +92,7 @@ def evaluate_policy(
     progress: bool = True,
     total: int | None = None,
     description: str = "eval",
+    scenario_params_fn: Any = None,
 ) -> EvalResult:
     """Rolls out `sdc_actor` on every scenario and scores the episodes.
 
@@ -105,6 +106,9 @@ def evaluate_policy(
       progress: show a tqdm progress bar.
       total: number of scenarios, for the progress bar.
       description: progress-bar label.
+      scenario_params_fn: optional host function `state -> pytree` computed once
+        per scenario (e.g. reference lines); the actor then receives
+        `(params, per_scenario)` with the per-scenario part batched.
 
     Returns:
       An `EvalResult`.
@@ -113,7 +117,8 @@ def evaluate_policy(
 
     from tqdm.auto import tqdm
 
-    fn = rollout.make_batched_rollout(sdc_actor, config)
+    in_axes = None if scenario_params_fn is None else (None, 0)
+    fn = rollout.make_batched_rollout(sdc_actor, config, params_in_axes=in_axes)
     base = jax.random.key(seed)
     per_step: dict[str, list[np.ndarray]] = {}
     intentions, ids = [], []
@@ -124,7 +129,17 @@ def evaluate_policy(
         keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(
             jnp.arange(offset, offset + batch_size)
         )
-        out = fn(params, batch, keys)
+        call_params = params
+        if scenario_params_fn is not None:
+            per = [
+                scenario_params_fn(jax.tree.map(lambda x, i=i: x[i], batch))
+                for i in range(batch_size)
+            ]
+            stacked = jax.tree.map(
+                lambda *xs: np.stack([np.asarray(x) for x in xs]), *per
+            )
+            call_params = (params, stacked)
+        out = fn(call_params, batch, keys)
         m = jax.tree.map(lambda x, n=num_real: np.asarray(x)[:n], out.metrics)
         for name in ("overlap", "offroad", "progress", "valid", "route_progress"):
             per_step.setdefault(name, []).append(getattr(m, name))
