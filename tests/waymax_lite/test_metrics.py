@@ -559,15 +559,15 @@ def test_jit_vmap_match_eager_loop():
     sdc_loop = [metrics.sdc_metrics(s, f) for s, f in zip(states, filts, strict=True)]
     # (The full metrics reuse the same primitives; jit them to keep the test fast.)
     full_loop = [J.run_metrics(s) for s in states]
-    bfilt = jax.jit(jax.vmap(lambda s: metrics.prefilter_road_edges(s, k=32)))(batch)
-    _tree_equal(bfilt, jax.tree.map(lambda *x: jnp.stack(x), *filts))
 
     @jax.jit
     @jax.vmap
-    def both(s, f):
-        return metrics.sdc_metrics(s, f), metrics.run_metrics(s)
+    def batched(s):
+        f = metrics.prefilter_road_edges(s, k=32)
+        return f, metrics.sdc_metrics(s, f), metrics.run_metrics(s)
 
-    sdc_out, full_out = both(batch, bfilt)
+    bfilt, sdc_out, full_out = batched(batch)
+    _tree_equal(bfilt, jax.tree.map(lambda *x: jnp.stack(x), *filts))
     for i in range(len(states)):
         _tree_equal(jax.tree.map(lambda x, i=i: x[i], sdc_out), sdc_loop[i])
         _tree_equal(jax.tree.map(lambda x, i=i: x[i], full_out), full_loop[i])
