@@ -36,8 +36,12 @@ def main(argv=None):
             with open(args.json, "w") as f:
                 json.dump(res, f, indent=2)
     elif args.cmd == "write":
-        files = report.write_split(args.out, args.split, range(args.start, args.start + args.num),
-                                   shard_size=args.shard_size)
+        files = report.write_split(
+            args.out,
+            args.split,
+            range(args.start, args.start + args.num),
+            shard_size=args.shard_size,
+        )
         print("\n".join(files))
     else:
         import numpy as np
@@ -48,8 +52,16 @@ def main(argv=None):
         imgs = []
         for k in args.index:
             st, info = generate_scenario(args.split, k)
-            imgs.append(viz.render_state(st, args.t, use_log=True, size_px=480, view_radius_m=60,
-                                         extra_text=f"{info.layout}: {info.intention_name}"))
+            imgs.append(
+                viz.render_state(
+                    st,
+                    args.t,
+                    use_log=True,
+                    size_px=480,
+                    view_radius_m=60,
+                    extra_text=f"{info.layout}: {info.intention_name}",
+                )
+            )
         viz.save_png(np.concatenate(imgs, 1), args.out)
     return 0
 

@@ -36,7 +36,7 @@ def route_movement(net, lanes):
         if mv == "ring":
             ring += 1
         if mv == "exit":
-            return "ring%d" % ring
+            return f"ring{ring}"
     return "straight"
 
 
@@ -69,13 +69,21 @@ def choose_sdc_start(net: roads.RoadNetwork, rng: np.random.Generator, warmup_s:
         s = float(rng.uniform(0.08, 0.3) * lane.length)
     routes = enumerate_routes(net, lane.id)
     mvs = [route_movement(net, r) for r in routes]
-    w = np.array([MOVEMENT_WEIGHTS.get(m, 1.0 if m.startswith("ring") else 0.5) for m in mvs])
+    w = np.array(
+        [MOVEMENT_WEIGHTS.get(m, 1.0 if m.startswith("ring") else 0.5) for m in mvs]
+    )
     # Equalise: each movement type equally likely, then uniform within it.
     kinds = sorted(set(mvs))
-    kind = kinds[int(rng.choice(len(kinds), p=np.array(
-        [w[[m == k for m in mvs]].max() for k in kinds]) / sum(
-        w[[m == k for m in mvs]].max() for k in kinds)))]
-    pick = [r for r, m in zip(routes, mvs) if m == kind]
+    kind = kinds[
+        int(
+            rng.choice(
+                len(kinds),
+                p=np.array([w[[m == k for m in mvs]].max() for k in kinds])
+                / sum(w[[m == k for m in mvs]].max() for k in kinds),
+            )
+        )
+    ]
+    pick = [r for r, m in zip(routes, mvs, strict=False) if m == kind]
     lanes = pick[int(rng.integers(len(pick)))]
     return lanes, s, kind
 
@@ -93,8 +101,9 @@ def lane_change_intent(net, lane_id, rng):
     return None
 
 
-def build_paths(net, start_lanes, start_xy, log_xy, log_valid, num_paths, num_points,
-                spacing=1.0):
+def build_paths(
+    net, start_lanes, start_xy, log_xy, log_valid, num_paths, num_points, spacing=1.0
+):
     """`sdc_paths`-style candidate routes from the SDC's lanes at the log start.
 
     Args:
@@ -108,16 +117,23 @@ def build_paths(net, start_lanes, start_xy, log_xy, log_valid, num_paths, num_po
       dict of numpy arrays x, y, z, ids, valid, arc_length `(P, Q)`, on_route `(P, 1)`.
     """
     P, Q = num_paths, num_points
-    out = dict(x=np.full((P, Q), -1.0, np.float32), y=np.full((P, Q), -1.0, np.float32),
-               z=np.full((P, Q), -1.0, np.float32), ids=np.full((P, Q), -1, np.int32),
-               valid=np.zeros((P, Q), bool), arc_length=np.full((P, Q), -1.0, np.float32),
-               on_route=np.zeros((P, 1), bool))
+    out = dict(
+        x=np.full((P, Q), -1.0, np.float32),
+        y=np.full((P, Q), -1.0, np.float32),
+        z=np.full((P, Q), -1.0, np.float32),
+        ids=np.full((P, Q), -1, np.int32),
+        valid=np.zeros((P, Q), bool),
+        arc_length=np.full((P, Q), -1.0, np.float32),
+        on_route=np.zeros((P, 1), bool),
+    )
     cands = []
     for lid in start_lanes:
         ln = net.lane(lid)
         k = int(np.argmin(np.linalg.norm(ln.xy - start_xy, axis=1)))
         s0 = max(0.0, ln.s[k] - 8.0)
-        for seq in enumerate_routes(net, lid, max_len=Q * spacing + s0 + 10, max_routes=P * 3):
+        for seq in enumerate_routes(
+            net, lid, max_len=Q * spacing + s0 + 10, max_routes=P * 3
+        ):
             xy, ids = [], []
             for m, l2 in enumerate(seq):
                 lx = net.lane(l2).xy
@@ -131,7 +147,9 @@ def build_paths(net, start_lanes, start_xy, log_xy, log_valid, num_paths, num_po
                 continue
             px = np.interp(s, cum, xy[:, 0])
             py = np.interp(s, cum, xy[:, 1])
-            pid = ids[np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(ids) - 1)]
+            pid = ids[
+                np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(ids) - 1)
+            ]
             cands.append((np.stack([px, py], -1), pid, s - s0))
     if not cands:
         return out
@@ -145,9 +163,11 @@ def build_paths(net, start_lanes, start_xy, log_xy, log_valid, num_paths, num_po
     order = [best] + [i for i in range(len(cands)) if i != best]
     order = order[:P]
     # Shuffle deterministically so the on-route path is not always first.
-    rng = np.random.default_rng(len(cands) * 7919 + int(1000 * abs(start_xy[0])) % 100003)
+    rng = np.random.default_rng(
+        len(cands) * 7919 + int(1000 * abs(start_xy[0])) % 100003
+    )
     perm = rng.permutation(len(order))
-    for slot, ci in zip(perm, order):
+    for slot, ci in zip(perm, order, strict=False):
         xy, pid, arc = cands[ci]
         n = len(xy)
         out["x"][slot, :n] = xy[:, 0]

@@ -60,11 +60,20 @@ def check_scenario(state: datatypes.SimulatorState) -> dict:
     )
 
 
-def run_report(num: int = 1000, split: str = "synthetic-val", config=None, start: int = 0,
-               verbose: bool = True) -> dict:
+def run_report(
+    num: int = 1000,
+    split: str = "synthetic-val",
+    config=None,
+    start: int = 0,
+    verbose: bool = True,
+) -> dict:
     """Generates `num` scenes of `split` and summarises the data checks."""
     config = config or scenario.SyntheticConfig()
-    lay, intent, move = collections.Counter(), collections.Counter(), collections.Counter()
+    lay, intent, move = (
+        collections.Counter(),
+        collections.Counter(),
+        collections.Counter(),
+    )
     n_ov = n_off = veh_off = veh_steps = 0
     raw_off = raw_steps = dropped_ov = dropped_off = retries = lc = 0
     sdc_acc, veh_speed, veh_acc, sdc_vmax = [], [], [], []
@@ -77,7 +86,9 @@ def run_report(num: int = 1000, split: str = "synthetic-val", config=None, start
         c = check_scenario(state)
         lay[info.layout] += 1
         intent[info.intention_name] += 1
-        move[info.movement if not info.movement.startswith("ring") else "roundabout"] += 1
+        move[
+            info.movement if not info.movement.startswith("ring") else "roundabout"
+        ] += 1
         n_ov += c["sdc_overlap"]
         n_off += c["sdc_offroad"]
         veh_off += c["veh_offroad_steps"]
@@ -93,18 +104,24 @@ def run_report(num: int = 1000, split: str = "synthetic-val", config=None, start
         veh_acc.append(c["veh_acc"])
         sdc_vmax.append(c["sdc_speed_max"])
         if verbose and (k - start + 1) % 100 == 0:
-            print(f"  {k - start + 1}/{num} scenes ({time.time() - t0:.0f} s)", flush=True)
+            print(
+                f"  {k - start + 1}/{num} scenes ({time.time() - t0:.0f} s)", flush=True
+            )
     sdc_acc = np.concatenate(sdc_acc)
     veh_speed = np.concatenate(veh_speed)
     veh_acc = np.concatenate(veh_acc)
 
     def pct(a, qs=(0.1, 1, 50, 99, 99.9)):
-        return {f"p{q:g}": round(float(np.percentile(a, q)), 3) for q in qs} if len(a) else {}
+        return (
+            {f"p{q:g}": round(float(np.percentile(a, q)), 3) for q in qs}
+            if len(a)
+            else {}
+        )
 
-    clean = num - sum(1 for _ in range(0))  # placeholder for symmetry
-    del clean
     out = dict(
-        split=split, num=num, start=start,
+        split=split,
+        num=num,
+        start=start,
         layouts={k: lay[k] for k in roads.LAYOUTS},
         intentions={k: intent[k] for k in evaluation.INTENTION_CLASSES},
         planned_movements=dict(sorted(move.items())),
@@ -129,25 +146,44 @@ def run_report(num: int = 1000, split: str = "synthetic-val", config=None, start
 
 
 def format_report(r: dict) -> str:
-    lines = [f"synthetic data report: {r['num']} scenes of {r['split']} (from {r['start']})"]
+    lines = [
+        f"synthetic data report: {r['num']} scenes of {r['split']} (from {r['start']})"
+    ]
     n = r["num"]
-    lines.append("layouts:    " + ", ".join(f"{k} {v} ({100 * v / n:.1f}%)" for k, v in r["layouts"].items()))
-    lines.append("intentions: " + ", ".join(f"{k} {v} ({100 * v / n:.1f}%)" for k, v in r["intentions"].items()))
-    lines.append("planned SDC movements: " + ", ".join(f"{k} {v}" for k, v in r["planned_movements"].items()))
     lines.append(
-        f"SDC on the log (t=10..89): overlap {100 * r['sdc_overlap_rate']:.2f}% of scenes, "
-        f"offroad {100 * r['sdc_offroad_rate']:.2f}%, clean {100 * r['sdc_clean_rate']:.2f}%")
+        "layouts:    "
+        + ", ".join(f"{k} {v} ({100 * v / n:.1f}%)" for k, v in r["layouts"].items())
+    )
     lines.append(
-        f"other vehicles offroad: {100 * r['vehicle_offroad_rate']:.3f}% of {r['vehicle_steps']} "
-        f"object-steps (before removal of offroad tracks: {100 * r['raw_vehicle_offroad_rate']:.3f}%)")
+        "intentions: "
+        + ", ".join(f"{k} {v} ({100 * v / n:.1f}%)" for k, v in r["intentions"].items())
+    )
     lines.append(
-        f"tracks removed: {r['dropped_overlap_tracks']} for overlaps, {r['dropped_offroad_tracks']} "
-        f"for offroad; {r['retried_attempts']} re-drawn scenes; SDC lane-change intents "
-        f"{r['sdc_lane_change_intents']}")
+        "planned SDC movements: "
+        + ", ".join(f"{k} {v}" for k, v in r["planned_movements"].items())
+    )
+    ov, off, ok = (
+        100 * r[k] for k in ("sdc_overlap_rate", "sdc_offroad_rate", "sdc_clean_rate")
+    )
+    lines.append(
+        f"SDC on the log (t=10..89): overlap {ov:.2f}% of scenes, "
+        f"offroad {off:.2f}%, clean {ok:.2f}%"
+    )
+    vo, raw = 100 * r["vehicle_offroad_rate"], 100 * r["raw_vehicle_offroad_rate"]
+    lines.append(
+        f"other vehicles offroad: {vo:.3f}% of {r['vehicle_steps']} object-steps "
+        f"(before removal of offroad tracks: {raw:.3f}%)"
+    )
+    lines.append(
+        f"tracks removed: {r['dropped_overlap_tracks']} for overlaps, "
+        f"{r['dropped_offroad_tracks']} for offroad; {r['retried_attempts']} "
+        f"re-drawn scenes; SDC lane-change intents {r['sdc_lane_change_intents']}"
+    )
     lines.append(f"SDC max speed {r['sdc_speed_max']} m/s; SDC accel {r['sdc_accel']}")
     lines.append(f"vehicle speed {r['vehicle_speed']}")
     lines.append(f"vehicle accel {r['vehicle_accel']}")
-    lines.append(f"generation: {r['gen_cpu_s_per_scene'] * 1000:.0f} ms CPU per scene; wall {r['wall_s']} s")
+    ms = r["gen_cpu_s_per_scene"] * 1000
+    lines.append(f"generation: {ms:.0f} ms CPU per scene; wall {r['wall_s']} s")
     return "\n".join(lines)
 
 
@@ -165,8 +201,11 @@ def write_split(path: str, split: str, indices, config=None, shard_size: int = 1
     files = []
     for n, lo in enumerate(range(0, len(indices), shard_size)):
         chunk = indices[lo : lo + shard_size]
-        flats, infos = zip(*[scenario.generate_flat(split, k, config) for k in chunk])
-        state = jax.tree.map(np.asarray, scenario.state_from_flat(scenario.stack_flat(list(flats))))
+        res = [scenario.generate_flat(split, k, config) for k in chunk]
+        flats, infos = [r[0] for r in res], [r[1] for r in res]
+        state = jax.tree.map(
+            np.asarray, scenario.state_from_flat(scenario.stack_flat(list(flats)))
+        )
         extra = dict(
             index=np.array([i.index for i in infos], np.int64),
             layout=np.array([roads.LAYOUTS.index(i.layout) for i in infos], np.int32),
@@ -176,6 +215,13 @@ def write_split(path: str, split: str, indices, config=None, shard_size: int = 1
         shards.write_shard(f, state, extra)
         files.append(f)
     with open(os.path.join(path, f"{split}.json"), "w") as fh:
-        json.dump(dict(split=split, indices=[int(i) for i in indices], files=[os.path.basename(f) for f in files],
-                       config=repr(config)), fh)
+        json.dump(
+            dict(
+                split=split,
+                indices=[int(i) for i in indices],
+                files=[os.path.basename(f) for f in files],
+                config=repr(config),
+            ),
+            fh,
+        )
     return files

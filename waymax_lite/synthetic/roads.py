@@ -85,7 +85,9 @@ def bezier(p0, h0, p1, h1, k0, k1, n=64) -> np.ndarray:
     c1 = p1 - k1 * np.array([np.cos(h1), np.sin(h1)])
     t = np.linspace(0, 1, n)[:, None]
     return (
-        (1 - t) ** 3 * p0 + 3 * (1 - t) ** 2 * t * c0 + 3 * (1 - t) * t**2 * c1
+        (1 - t) ** 3 * p0
+        + 3 * (1 - t) ** 2 * t * c0
+        + 3 * (1 - t) * t**2 * c1
         + t**3 * p1
     )
 
@@ -116,7 +118,9 @@ def turn_connector(p0, h0, p1, h1, radius):
     n_arc = max(int(abs(delta) * r / 0.25), 4)
     ang = a0 + np.linspace(0, delta, n_arc)
     arc = c + r * np.stack([np.cos(ang), np.sin(ang)], -1)
-    return np.concatenate([np.asarray(p0, float)[None], arc, np.asarray(p1, float)[None]])
+    return np.concatenate(
+        [np.asarray(p0, float)[None], arc, np.asarray(p1, float)[None]]
+    )
 
 
 def _line_intersection(p, u, q, v):
@@ -135,8 +139,12 @@ def reference_line(length: float, kappa_fn, h0=0.0, origin=(0.0, 0.0)):
     k = kappa_fn(s)
     ds = np.diff(s)
     h = h0 + np.concatenate([[0.0], np.cumsum(0.5 * (k[1:] + k[:-1]) * ds)])
-    x = origin[0] + np.concatenate([[0.0], np.cumsum(np.cos(h[:-1] + 0.5 * np.diff(h)) * ds)])
-    y = origin[1] + np.concatenate([[0.0], np.cumsum(np.sin(h[:-1] + 0.5 * np.diff(h)) * ds)])
+    x = origin[0] + np.concatenate(
+        [[0.0], np.cumsum(np.cos(h[:-1] + 0.5 * np.diff(h)) * ds)]
+    )
+    y = origin[1] + np.concatenate(
+        [[0.0], np.cumsum(np.sin(h[:-1] + 0.5 * np.diff(h)) * ds)]
+    )
     return np.stack([x, y], -1), h, s
 
 
@@ -178,7 +186,9 @@ class PedPath:
 
     xy: np.ndarray
     start_s: float  # where the pedestrian waits at the kerb before crossing
-    zone: tuple | None  # (centre (2,), unit axis along the walk (2,), half_len, half_wid)
+    zone: (
+        tuple | None
+    )  # (centre (2,), unit axis along the walk (2,), half_len, half_wid)
 
 
 @dataclasses.dataclass
@@ -228,7 +238,9 @@ def _find_conflicts(net: RoadNetwork, thresh: float = 2.9) -> dict:
             if b.id in a.successors or a.id in b.successors:
                 continue
             pb = b.xy[::2]
-            if (pa.min(0) - thresh > pb.max(0)).any() or (pb.min(0) - thresh > pa.max(0)).any():
+            if (pa.min(0) - thresh > pb.max(0)).any() or (
+                pb.min(0) - thresh > pa.max(0)
+            ).any():
                 continue
             d = np.linalg.norm(pa[:, None] - pb[None], axis=-1)
             close = d < thresh
@@ -293,8 +305,18 @@ def _sides(spec: CorridorSpec):
     return half_m, w, bike_w, park_w, shoulder
 
 
-def build_corridor(b: _Builder, ref, h, s, spec: CorridorSpec, s_lo=0.0, s_hi=None,
-                   edges=True, arm=-1, outward_priority=2):
+def build_corridor(
+    b: _Builder,
+    ref,
+    h,
+    s,
+    spec: CorridorSpec,
+    s_lo=0.0,
+    s_hi=None,
+    edges=True,
+    arm=-1,
+    outward_priority=2,
+):
     """Adds a corridor along reference `ref`; lanes span `[s_lo, s_hi]`.
 
     Returns dict with forward/backward lane lists (innermost first), the edge
@@ -318,17 +340,26 @@ def build_corridor(b: _Builder, ref, h, s, spec: CorridorSpec, s_lo=0.0, s_hi=No
         if drop_mask is not None and k == n_f - 1:
             xy = xy[drop_mask]
             dead = True
-        ln = b.lane(xy, width=w, speed_limit=spec.speed, kind=spec.kind, dead_end=dead,
-                    arm=arm, incoming=False, priority=outward_priority)
+        ln = b.lane(
+            xy,
+            width=w,
+            speed_limit=spec.speed,
+            kind=spec.kind,
+            dead_end=dead,
+            arm=arm,
+            incoming=False,
+            priority=outward_priority,
+        )
         fwd.append(ln)
     for k in range(spec.n_bwd):
         off = half_m + (k + 0.5) * w
         xy = offset(R, H, off)[::-1]
-        ln = b.lane(xy, width=w, speed_limit=spec.speed, kind=spec.kind, arm=arm,
-                    incoming=True)
+        ln = b.lane(
+            xy, width=w, speed_limit=spec.speed, kind=spec.kind, arm=arm, incoming=True
+        )
         bwd.append(ln)
     for group in (fwd, bwd):
-        for a, c in zip(group[:-1], group[1:]):
+        for a, c in zip(group[:-1], group[1:], strict=False):
             a.right, c.left = c.id, a.id
     # Road lines.
     for k in range(1, n_f):
@@ -339,7 +370,11 @@ def build_corridor(b: _Builder, ref, h, s, spec: CorridorSpec, s_lo=0.0, s_hi=No
     for k in range(1, spec.n_bwd):
         b.line(offset(R, H, half_m + k * w)[::-1], BROKEN_WHITE)
     if undivided and spec.n_fwd and spec.n_bwd:
-        kind = SOLID_DOUBLE_YELLOW if (spec.n_fwd + spec.n_bwd > 2 or b.rng.random() < 0.6) else BROKEN_YELLOW
+        kind = (
+            SOLID_DOUBLE_YELLOW
+            if (spec.n_fwd + spec.n_bwd > 2 or b.rng.random() < 0.6)
+            else BROKEN_YELLOW
+        )
         b.line(R, kind)
     # Outer widths (to the kerb) on each side, possibly tapering for a lane drop.
     w_r = half_m + n_f * w + bike_w + park_w + sh
@@ -356,21 +391,39 @@ def build_corridor(b: _Builder, ref, h, s, spec: CorridorSpec, s_lo=0.0, s_hi=No
     bikes = []
     if spec.bike:
         if spec.n_fwd:
-            bikes.append(b.lane(offset(R, H, -(half_m + n_f * w + bike_w / 2)), width=bike_w,
-                                speed_limit=6.0, kind=LANE_BIKE, arm=arm))
+            bikes.append(
+                b.lane(
+                    offset(R, H, -(half_m + n_f * w + bike_w / 2)),
+                    width=bike_w,
+                    speed_limit=6.0,
+                    kind=LANE_BIKE,
+                    arm=arm,
+                )
+            )
         if spec.n_bwd:
-            bikes.append(b.lane(offset(R, H, half_m + spec.n_bwd * w + bike_w / 2)[::-1],
-                                width=bike_w, speed_limit=6.0, kind=LANE_BIKE, arm=arm,
-                                incoming=True))
+            bikes.append(
+                b.lane(
+                    offset(R, H, half_m + spec.n_bwd * w + bike_w / 2)[::-1],
+                    width=bike_w,
+                    speed_limit=6.0,
+                    kind=LANE_BIKE,
+                    arm=arm,
+                    incoming=True,
+                )
+            )
     park_lines = []
     if spec.parking:
         if spec.n_fwd:
             park_lines.append((offset(R, H, -(w_r - sh - park_w / 2)), H))
         if spec.n_bwd:
-            park_lines.append((offset(R, H, w_l - sh - park_w / 2)[::-1], H[::-1] + np.pi))
+            park_lines.append(
+                (offset(R, H, w_l - sh - park_w / 2)[::-1], H[::-1] + np.pi)
+            )
     out = dict(fwd=fwd, bwd=bwd, bikes=bikes, w_r=w_r, w_l=w_l, park=park_lines)
     # Full-length edges (independent of the lane range).
-    right_edge = offset(ref, h, -np.interp(s, S, w_r_s) if spec.drop_s is not None else -w_r)
+    right_edge = offset(
+        ref, h, -np.interp(s, S, w_r_s) if spec.drop_s is not None else -w_r
+    )
     left_edge = offset(ref, h, w_l)[::-1]
     out["right_edge"], out["left_edge"] = right_edge, left_edge
     if edges:
@@ -392,8 +445,12 @@ def _crosswalk(b: _Builder, ref, h, s, s_c, w_r, w_l, depth=3.5, ped=True):
     c, hh = ref[i], h[i]
     t = np.array([np.cos(hh), np.sin(hh)])
     n = np.array([-np.sin(hh), np.cos(hh)])
-    p = [c - w_r * n - depth / 2 * t, c - w_r * n + depth / 2 * t,
-         c + w_l * n + depth / 2 * t, c + w_l * n - depth / 2 * t]
+    p = [
+        c - w_r * n - depth / 2 * t,
+        c - w_r * n + depth / 2 * t,
+        c + w_l * n + depth / 2 * t,
+        c + w_l * n - depth / 2 * t,
+    ]
     poly = np.array(p + [p[0]])
     b.net.crosswalks.append(poly)
     if ped:
@@ -419,13 +476,17 @@ def _corridor_layout(rng, layout: str) -> RoadNetwork:
             n_f, n_b = min(n_f, 2), min(n_b, 2)
     lane_w = float(rng.uniform(3.2, 3.8))
     big = n_f + n_b >= 5
-    divided = (n_f >= 2 and n_b >= 1 and rng.random() < (0.7 if big else 0.35))
+    divided = n_f >= 2 and n_b >= 1 and rng.random() < (0.7 if big else 0.35)
     median_w = float(rng.uniform(1.5, 6.0)) if divided else 0.0
     freeway = divided and n_f >= 3 and rng.random() < 0.6
     small = n_f + n_b <= 4 and not freeway and layout != "merge"
     spec = CorridorSpec(
-        n_fwd=n_f, n_bwd=n_b, lane_w=lane_w, median_w=median_w,
-        bike=small and rng.random() < 0.35, parking=small and rng.random() < 0.4,
+        n_fwd=n_f,
+        n_bwd=n_b,
+        lane_w=lane_w,
+        median_w=median_w,
+        bike=small and rng.random() < 0.35,
+        parking=small and rng.random() < 0.4,
         speed=float(rng.uniform(24.0, 30.0) if freeway else rng.uniform(10.0, 17.5)),
         kind=LANE_FREEWAY if freeway else LANE_SURFACE,
     )
@@ -448,8 +509,11 @@ def _corridor_layout(rng, layout: str) -> RoadNetwork:
         else:  # s-bend
             arc2 = float(rng.uniform(40, min(110, 0.4 * np.pi * r)))
             s1 = a0 + 2 * tr + arc
-            knots = [(a0, a0 + tr, sign / r), (s1 - tr, s1 + tr, -sign / r),
-                     (s1 + tr + arc2, s1 + 2 * tr + arc2, 0.0)]
+            knots = [
+                (a0, a0 + tr, sign / r),
+                (s1 - tr, s1 + tr, -sign / r),
+                (s1 + tr + arc2, s1 + 2 * tr + arc2, 0.0),
+            ]
             length = max(length, s1 + 2 * tr + arc2 + 60)
 
         def kfn(s, knots=knots):
@@ -460,6 +524,7 @@ def _corridor_layout(rng, layout: str) -> RoadNetwork:
                 k = np.where(s >= s0, prev + (val - prev) * t, k)
                 prev = val
             return k
+
     if layout == "merge":
         spec.drop_s = float(rng.uniform(0.45, 0.6) * length)
         spec.taper = float(rng.uniform(40, 70))
@@ -484,8 +549,12 @@ def _corridor_layout(rng, layout: str) -> RoadNetwork:
         n = np.array([-np.sin(h[i]), np.cos(h[i])])
         t = np.array([np.cos(h[i]), np.sin(h[i])])
         walk = np.array([ref[i] - (c["w_r"] + 2) * n, ref[i] + (c["w_l"] + 2) * n])
-        zone = (ref[i] + (c["w_l"] - c["w_r"]) / 2 * n, n,
-                (c["w_r"] + c["w_l"]) / 2, 1.5)
+        zone = (
+            ref[i] + (c["w_l"] - c["w_r"]) / 2 * n,
+            n,
+            (c["w_r"] + c["w_l"]) / 2,
+            1.5,
+        )
         if rng.random() < 0.5:
             walk = walk[::-1]
             zone = (zone[0], -n, zone[2], zone[3])
@@ -497,11 +566,21 @@ def _corridor_layout(rng, layout: str) -> RoadNetwork:
         n = np.array([-np.sin(h[i]), np.cos(h[i])])
         t = np.array([np.cos(h[i]), np.sin(h[i])])
         cc = ref[i]
-        p = [cc - c["w_r"] * n - 0.6 * t, cc - c["w_r"] * n + 0.6 * t,
-             cc + c["w_l"] * n + 0.6 * t, cc + c["w_l"] * n - 0.6 * t]
+        p = [
+            cc - c["w_r"] * n - 0.6 * t,
+            cc - c["w_r"] * n + 0.6 * t,
+            cc + c["w_l"] * n + 0.6 * t,
+            cc + c["w_l"] * n - 0.6 * t,
+        ]
         b.net.speed_bumps.append(np.array(p + [p[0]]))
-    b.net.params = dict(n_fwd=n_f, n_bwd=n_b, lane_w=lane_w, median_w=median_w,
-                        speed=spec.speed, length=length)
+    b.net.params = dict(
+        n_fwd=n_f,
+        n_bwd=n_b,
+        lane_w=lane_w,
+        median_w=median_w,
+        speed=spec.speed,
+        length=length,
+    )
     return b.net.finalize()
 
 
@@ -528,13 +607,20 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
         n_b = int(rng.choice([1, 2], p=[0.6, 0.4]))
         # Arms 0/2 carry the main road (n_a lanes each way), 1/3 the cross road.
         lanes_in = [n_a, n_b, n_a, n_b]
-        lanes_out = [max(1, n_a - (rng.random() < 0.3)), n_b, max(1, n_a - (rng.random() < 0.3)), n_b]
+        lanes_out = [
+            max(1, n_a - (rng.random() < 0.3)),
+            n_b,
+            max(1, n_a - (rng.random() < 0.3)),
+            n_b,
+        ]
         lanes_out = [lanes_out[0], n_b, lanes_out[2], n_b]
         # Straight-through needs as many outgoing lanes as through lanes arrive.
-        lanes_out = [max(lanes_out[0], lanes_in[2] - (lanes_in[2] > 1)),
-                     lanes_out[1],
-                     max(lanes_out[2], lanes_in[0] - (lanes_in[0] > 1)),
-                     lanes_out[3]]
+        lanes_out = [
+            max(lanes_out[0], lanes_in[2] - (lanes_in[2] > 1)),
+            lanes_out[1],
+            max(lanes_out[2], lanes_in[0] - (lanes_in[0] > 1)),
+            lanes_out[3],
+        ]
         corner_r = float(rng.uniform(6.0, 12.0))
         arm_len = [float(rng.uniform(75, 100)) for _ in range(4)]
         control = "light"
@@ -545,12 +631,18 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
         lanes_in = [n_a, 1, n_a]
         lanes_out = [n_a, 1, n_a]
         corner_r = float(rng.uniform(6.0, 12.0))
-        arm_len = [float(rng.uniform(80, 110)), float(rng.uniform(60, 90)), float(rng.uniform(80, 110))]
+        arm_len = [
+            float(rng.uniform(80, 110)),
+            float(rng.uniform(60, 90)),
+            float(rng.uniform(80, 110)),
+        ]
         control = "stop"
         del rot
     else:  # roundabout
         n_arms = int(rng.choice([3, 4], p=[0.3, 0.7]))
-        base = np.linspace(0, 2 * np.pi, n_arms, endpoint=False) + rng.uniform(-0.15, 0.15, n_arms)
+        base = np.linspace(0, 2 * np.pi, n_arms, endpoint=False) + rng.uniform(
+            -0.15, 0.15, n_arms
+        )
         lanes_in = [1] * n_arms
         lanes_out = [1] * n_arms
         corner_r = 0.0
@@ -567,16 +659,22 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
     n = len(ang)
     u = np.stack([np.cos(ang), np.sin(ang)], -1)
     nrm = np.stack([-np.sin(ang), np.cos(ang)], -1)
-    specs = [CorridorSpec(lanes_out[i], lanes_in[i], lane_w, speed=speed) for i in range(n)]
+    specs = [
+        CorridorSpec(lanes_out[i], lanes_in[i], lane_w, speed=speed) for i in range(n)
+    ]
     w_r = np.array([lanes_out[i] * lane_w + 0.4 for i in range(n)])
     w_l = np.array([lanes_in[i] * lane_w + 0.4 for i in range(n)])
-    crosswalk = [rng.random() < (0.75 if layout != "roundabout" else 0.5) for _ in range(n)]
+    crosswalk = [
+        rng.random() < (0.75 if layout != "roundabout" else 0.5) for _ in range(n)
+    ]
     if layout == "roundabout":
         r_in = float(rng.uniform(8.0, 15.0))
         ring_w = 5.5
         r_ring = r_in + ring_w / 2
         r_out = r_in + ring_w
-        mouth = np.array([np.sqrt(max(r_out**2 - max(w_l[i], w_r[i]) ** 2, 1.0)) for i in range(n)])
+        mouth = np.array(
+            [np.sqrt(max(r_out**2 - max(w_l[i], w_r[i]) ** 2, 1.0)) for i in range(n)]
+        )
     else:
         mouth = np.zeros(n)
         for i in range(n):
@@ -596,13 +694,17 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
     for i in range(n):
         length = arm_len[i]
         origin = mouth[i] * u[i]
-        ref, h, s = reference_line(length, lambda s: np.zeros_like(s), h0=float(ang[i]), origin=origin)
+        ref, h, s = reference_line(
+            length, lambda s: np.zeros_like(s), h0=float(ang[i]), origin=origin
+        )
         c = build_corridor(b, ref, h, s, specs[i], s_lo=s_stop[i], edges=False, arm=i)
         for ln in c["bwd"]:
             ln.control = control if control != "yield" else ""
         arms.append(c)
         if crosswalk[i]:
-            _crosswalk(b, ref, h, s, 2.5 if layout != "roundabout" else 4.0, w_r[i], w_l[i])
+            _crosswalk(
+                b, ref, h, s, 2.5 if layout != "roundabout" else 4.0, w_r[i], w_l[i]
+            )
         # Centre line across the junction mouth area is absent (as in real maps).
     # Kerb corners: arm i left edge (inward) -> fillet -> arm i+1 right edge.
     for i in range(n):
@@ -634,7 +736,9 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
             mid = None
             if C is not None and gap <= np.deg2rad(165):
                 dk = abs(float(wrap(ang[j] - ang[i] - np.pi)))
-                mid = turn_connector(A, ang[i] + np.pi, B, ang[j], corner_r / np.tan(dk / 2))
+                mid = turn_connector(
+                    A, ang[i] + np.pi, B, ang[j], corner_r / np.tan(dk / 2)
+                )
             if mid is None:
                 mid = np.stack([A, B])
         b.edge(np.concatenate([le, mid[1:-1] if layout != "roundabout" else mid, re]))
@@ -683,9 +787,13 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                         k0 = k1 = 0.42 * chord
                     xy = None
                     if mv in ("left", "right"):
-                        margin = w_l[i] - (len(ins) - 0.5) * lane_w if mv == "right" else 0.0
+                        margin = (
+                            w_l[i] - (len(ins) - 0.5) * lane_w if mv == "right" else 0.0
+                        )
                         dk = abs(float(wrap(h1 - h0)))
-                        rad = corner_r / np.tan(dk / 2) + margin if mv == "right" else 1e3
+                        rad = (
+                            corner_r / np.tan(dk / 2) + margin if mv == "right" else 1e3
+                        )
                         xy = turn_connector(p0, h0, p1, h1, rad)
                     if xy is None:
                         xy = bezier(p0, h0, p1, h1, k0, k1, n=80)
@@ -695,8 +803,16 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                     if layout == "t_junction":
                         minor = lanes_in[i] == 1 and n_a > 1 or _is_minor(i, ang)
                         prio = 1 if minor else (2 if mv == "left" else 3)
-                    ln = b.lane(xy, width=lane_w, speed_limit=speed, kind=LANE_SURFACE,
-                                junction=True, movement=mv, priority=prio, arm=i)
+                    ln = b.lane(
+                        xy,
+                        width=lane_w,
+                        speed_limit=speed,
+                        kind=LANE_SURFACE,
+                        junction=True,
+                        movement=mv,
+                        priority=prio,
+                        arm=i,
+                    )
                     a.successors.append(ln.id)
                     ln.successors.append(c.id)
                     conns.append(ln)
@@ -717,8 +833,15 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
             da = (a1 - a0) % (2 * np.pi)
             t = np.linspace(0, da, max(int(da * r_ring / 0.5), 3))
             xy = np.stack([r_ring * np.cos(a0 + t), r_ring * np.sin(a0 + t)], -1)
-            ln = b.lane(xy, width=ring_w, speed_limit=min(speed, 8.5), kind=LANE_SURFACE,
-                        junction=True, movement="ring", priority=3)
+            ln = b.lane(
+                xy,
+                width=ring_w,
+                speed_limit=min(speed, 8.5),
+                kind=LANE_SURFACE,
+                junction=True,
+                movement="ring",
+                priority=3,
+            )
             ring.append(ln)
         for q in range(m):
             ring[q].successors.append(ring[(q + 1) % m].id)
@@ -728,15 +851,31 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
             if kind == "entry":
                 a = arms[i]["bwd"][0]
                 xy = bezier(a.xy[-1], a.heading[-1], p_ring, h_ring, 5.0, 5.0)
-                ln = b.lane(xy, width=lane_w, speed_limit=min(speed, 8.5), kind=LANE_SURFACE,
-                            junction=True, movement="entry", priority=1, arm=i)
+                ln = b.lane(
+                    xy,
+                    width=lane_w,
+                    speed_limit=min(speed, 8.5),
+                    kind=LANE_SURFACE,
+                    junction=True,
+                    movement="entry",
+                    priority=1,
+                    arm=i,
+                )
                 a.successors.append(ln.id)
                 ln.successors.append(ring[q].id)
             else:
                 c = arms[i]["fwd"][0]
                 xy = bezier(p_ring, h_ring, c.xy[0], c.heading[0], 5.0, 5.0)
-                ln = b.lane(xy, width=lane_w, speed_limit=min(speed, 8.5), kind=LANE_SURFACE,
-                            junction=True, movement="exit", priority=3, arm=i)
+                ln = b.lane(
+                    xy,
+                    width=lane_w,
+                    speed_limit=min(speed, 8.5),
+                    kind=LANE_SURFACE,
+                    junction=True,
+                    movement="exit",
+                    priority=3,
+                    arm=i,
+                )
                 ring[(q - 1) % m].successors.append(ln.id)
                 ln.successors.append(c.id)
     # Traffic lights / stop signs on incoming lanes.
@@ -749,8 +888,13 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                 else:
                     ln.control = ""
         green = float(rng.uniform(7.0, 14.0))
-        b.net.signal = dict(groups=n, green=green, yellow=3.0, all_red=float(rng.uniform(1.5, 2.5)),
-                            offset=float(rng.uniform(0, 100.0)))
+        b.net.signal = dict(
+            groups=n,
+            green=green,
+            yellow=3.0,
+            all_red=float(rng.uniform(1.5, 2.5)),
+            offset=float(rng.uniform(0, 100.0)),
+        )
     elif control == "stop":
         for i in range(n):
             minor = _is_minor(i, ang)
@@ -758,22 +902,36 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                 if minor:
                     if k == len(arms[i]["bwd"]) - 1:
                         side = ln.xy[-1] + (lane_w / 2 + 0.8) * np.array(
-                            [np.sin(ln.heading[-1]), -np.cos(ln.heading[-1])])
+                            [np.sin(ln.heading[-1]), -np.cos(ln.heading[-1])]
+                        )
                         b.net.stop_signs.append((side, ln.id))
                 else:
                     ln.control = ""
-    b.net.params = dict(arms=n, lanes_in=lanes_in, lanes_out=lanes_out, lane_w=lane_w,
-                        speed=speed)
+    b.net.params = dict(
+        arms=n, lanes_in=lanes_in, lanes_out=lanes_out, lane_w=lane_w, speed=speed
+    )
     return b.net.finalize()
 
 
 def _is_minor(i, ang):
     """In a T-junction the minor arm is the one with no opposite arm."""
-    opp = [abs(wrap(ang[j] - ang[i] - np.pi)) < np.deg2rad(35) for j in range(len(ang)) if j != i]
+    opp = [
+        abs(wrap(ang[j] - ang[i] - np.pi)) < np.deg2rad(35)
+        for j in range(len(ang))
+        if j != i
+    ]
     return not any(opp)
 
 
-LAYOUTS = ("straight", "curve", "s_bend", "merge", "four_way", "t_junction", "roundabout")
+LAYOUTS = (
+    "straight",
+    "curve",
+    "s_bend",
+    "merge",
+    "four_way",
+    "t_junction",
+    "roundabout",
+)
 
 
 def build_network(layout: str, rng: np.random.Generator) -> RoadNetwork:

@@ -54,11 +54,18 @@ class SyntheticConfig:
     max_attempts: int = 4
 
     def __post_init__(self):
-        for name in ("max_num_objects", "max_num_rg_points", "num_traffic_lights",
-                     "num_paths", "points_per_path"):
+        for name in (
+            "max_num_objects",
+            "max_num_rg_points",
+            "num_traffic_lights",
+            "num_paths",
+            "points_per_path",
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
-                raise ValueError(f"SyntheticConfig.{name} must be a positive int, got {v!r}")
+                raise ValueError(
+                    f"SyntheticConfig.{name} must be a positive int, got {v!r}"
+                )
         names = [n for n, _ in self.layouts]
         bad = [n for n in names if n not in roads.LAYOUTS]
         if bad or not names:
@@ -102,10 +109,22 @@ class GenerationError(RuntimeError):
 def _vehicle_size(rng, big_ok=True):
     r = rng.random()
     if r < 0.7:
-        return (float(rng.uniform(4.2, 4.9)), float(rng.uniform(1.75, 1.95)), float(rng.uniform(1.4, 1.7)))
+        return (
+            float(rng.uniform(4.2, 4.9)),
+            float(rng.uniform(1.75, 1.95)),
+            float(rng.uniform(1.4, 1.7)),
+        )
     if r < 0.92 or not big_ok:
-        return (float(rng.uniform(4.9, 5.8)), float(rng.uniform(1.95, 2.15)), float(rng.uniform(1.7, 2.2)))
-    return (float(rng.uniform(8.0, 12.0)), float(rng.uniform(2.4, 2.6)), float(rng.uniform(2.8, 3.4)))
+        return (
+            float(rng.uniform(4.9, 5.8)),
+            float(rng.uniform(1.95, 2.15)),
+            float(rng.uniform(1.7, 2.2)),
+        )
+    return (
+        float(rng.uniform(8.0, 12.0)),
+        float(rng.uniform(2.4, 2.6)),
+        float(rng.uniform(2.8, 3.4)),
+    )
 
 
 # ----------------------------------------------------------------------------
@@ -113,7 +132,7 @@ def _vehicle_size(rng, big_ok=True):
 
 
 def _far_from(xy, length, placed, extra=4.0):
-    for (px, py, pl) in placed:
+    for px, py, pl in placed:
         if np.hypot(xy[0] - px, xy[1] - py) < 0.5 * (length + pl) + extra:
             return False
     return True
@@ -132,8 +151,11 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
     sdc = sim.add_mover(route, s_sdc, v_sdc, sdc_size, traffic.VEHICLE, sdc_params)
     if net.signal is not None:
         # Bias the signal phase so the SDC's approach often turns green soon.
-        groups = [net.lights[net.lane(lid).light]["group"] for lid in lanes
-                  if net.lane(lid).light >= 0]
+        groups = [
+            net.lights[net.lane(lid).light]["group"]
+            for lid in lanes
+            if net.lane(lid).light >= 0
+        ]
         if groups:
             sg = net.signal
             period = sg["green"] + sg["yellow"] + sg["all_red"]
@@ -161,7 +183,11 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
         s = float(rng.uniform(2.0, 25.0))
         while s < ln.length - 8.0:
             otype = traffic.CYCLIST if bike else traffic.VEHICLE
-            size = (1.8, 0.7, 1.7) if bike else _vehicle_size(rng, big_ok=not ln.incoming or ln.arm < 0)
+            size = (
+                (1.8, 0.7, 1.7)
+                if bike
+                else _vehicle_size(rng, big_ok=not ln.incoming or ln.arm < 0)
+            )
             k = min(int(s / roads.LANE_DS), len(ln.xy) - 1)
             xy = ln.xy[k]
             if _far_from(xy, size[0], placed, 5.0):
@@ -171,19 +197,28 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
                     chain = [c for c in chain[:1]]
                     nxt = chain
                     while True:
-                        succ = [x for x in net.lane(nxt[-1]).successors if net.lane(x).movement in ("straight",)]
+                        succ = [
+                            x
+                            for x in net.lane(nxt[-1]).successors
+                            if net.lane(x).movement in ("straight",)
+                        ]
                         if not succ or len(nxt) > 8:
                             break
                         nxt = nxt + [succ[0]]
                     chain = nxt
                 r = traffic.build_route(net, chain, a_lat=params.a_lat)
-                v = float(min(ln.speed_limit * params.v0_factor, ln.speed_limit) * rng.uniform(0.5, 0.95))
+                v = float(
+                    min(ln.speed_limit * params.v0_factor, ln.speed_limit)
+                    * rng.uniform(0.5, 0.95)
+                )
                 if bike:
                     v = float(rng.uniform(3.0, 5.5))
                 # slower when a stop line is near
                 d_end = ln.length - s
                 if ln.control or ln.dead_end or (ln.incoming and ln.arm >= 0):
-                    v = min(v, float(np.sqrt(max(0.0, 2 * 1.5 * max(d_end - 6.0, 0.0)))))
+                    v = min(
+                        v, float(np.sqrt(max(0.0, 2 * 1.5 * max(d_end - 6.0, 0.0))))
+                    )
                 sim.add_mover(r, s, v, size, otype, params)
                 placed.append((xy[0], xy[1], size[0]))
             gap = (float(rng.uniform(8.0, 40.0)) / density) * (3.0 if bike else 1.0)
@@ -199,19 +234,31 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
             shifted = xy + lat * nrm
             if rng.random() < 0.5:
                 shifted = shifted[::-1]
-                zone = path.zone and (path.zone[0], -path.zone[1], path.zone[2], path.zone[3])
+                zone = path.zone and (
+                    path.zone[0],
+                    -path.zone[1],
+                    path.zone[2],
+                    path.zone[3],
+                )
             else:
                 zone = path.zone
             p = roads.PedPath(shifted, path.start_s, zone)
             s0 = float(rng.uniform(0.0, path.start_s))
-            sim.add_ped(p, s0, float(rng.uniform(1.1, 1.6)), (float(rng.uniform(0.5, 0.9)),) * 2 + (1.7,),
-                        wait=float(rng.uniform(0.0, 8.0)))
+            sim.add_ped(
+                p,
+                s0,
+                float(rng.uniform(1.1, 1.6)),
+                (float(rng.uniform(0.5, 0.9)),) * 2 + (1.7,),
+                wait=float(rng.uniform(0.0, 8.0)),
+            )
     for sw in net.sidewalks:
         if rng.random() < 0.25:
             cum = roads.arclength(sw)
             p = roads.PedPath(sw, 0.0, None)
             s0 = float(rng.uniform(0, cum[-1] * 0.7))
-            sim.add_ped(p, s0, float(rng.uniform(1.0, 1.6)), (0.7, 0.7, 1.7), sidewalk=True)
+            sim.add_ped(
+                p, s0, float(rng.uniform(1.0, 1.6)), (0.7, 0.7, 1.7), sidewalk=True
+            )
     return sdc, movement, side is not None
 
 
@@ -225,15 +272,27 @@ def _spawn_sources(net, rng, sim: traffic.Sim, rate):
         ok = True
         for j in range(len(sim.kind)):
             if sim.active[j] and sim.kind[j] == traffic.MOVER:
-                if np.hypot(sim.pose[j][0] - start[0], sim.pose[j][1] - start[1]) < 25.0:
+                if (
+                    np.hypot(sim.pose[j][0] - start[0], sim.pose[j][1] - start[1])
+                    < 25.0
+                ):
                     ok = False
                     break
         if not ok:
             continue
         size = _vehicle_size(rng, big_ok=False)
         params = traffic.sample_params(rng, traffic.VEHICLE)
-        r = traffic.build_route(net, traffic.random_chain(net, ln.id, rng), a_lat=params.a_lat)
-        sim.add_mover(r, size[0] / 2 + 0.5, float(ln.speed_limit * 0.7), size, traffic.VEHICLE, params)
+        r = traffic.build_route(
+            net, traffic.random_chain(net, ln.id, rng), a_lat=params.a_lat
+        )
+        sim.add_mover(
+            r,
+            size[0] / 2 + 0.5,
+            float(ln.speed_limit * 0.7),
+            size,
+            traffic.VEHICLE,
+            params,
+        )
 
 
 # ----------------------------------------------------------------------------
@@ -258,7 +317,9 @@ def _sat_overlap(ca, cb):
             ax = e / np.maximum(np.linalg.norm(e, axis=-1, keepdims=True), 1e-9)
             pa = np.einsum("pkd,pd->pk", ca, ax)
             pb = np.einsum("pkd,pd->pk", cb, ax)
-            out &= np.minimum(pa.max(1), pb.max(1)) - np.maximum(pa.min(1), pb.min(1)) > 0
+            out &= (
+                np.minimum(pa.max(1), pb.max(1)) - np.maximum(pa.min(1), pb.min(1)) > 0
+            )
     return out
 
 
@@ -277,7 +338,7 @@ def overlap_pairs(x, y, yaw, length, width, valid):
             continue
         a, b = ii[m], jj[m]
         hit = _sat_overlap(corners[a, t], corners[b, t])
-        for p, q in zip(a[hit], b[hit]):
+        for p, q in zip(a[hit], b[hit], strict=False):
             out.append((t, p, q))
     return np.array(out, int).reshape(-1, 3)
 
@@ -337,8 +398,20 @@ def build_roadgraph(net: roads.RoadNetwork, capacity: int):
             out.append((p, t, i))
         return out
 
-    for lane_sp, line_sp in ((1.0, 1.0), (1.0, 2.0), (2.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.0)):
-        feats = sample(lanes, lane_sp) + sample(lines, line_sp) + sample(other, 1.0) + sample(edges, 1.0)
+    for lane_sp, line_sp in (
+        (1.0, 1.0),
+        (1.0, 2.0),
+        (2.0, 2.0),
+        (2.0, 3.0),
+        (3.0, 4.0),
+        (4.0, 6.0),
+    ):
+        feats = (
+            sample(lanes, lane_sp)
+            + sample(lines, line_sp)
+            + sample(other, 1.0)
+            + sample(edges, 1.0)
+        )
         total = sum(len(p) for p, _, _ in feats)
         if total <= capacity:
             break
@@ -353,8 +426,12 @@ def build_roadgraph(net: roads.RoadNetwork, capacity: int):
     ids = np.full(R, -1, np.int32)
     valid = np.zeros(R, bool)
     # edges must survive truncation: lanes, edges, others, then lines
-    order = [f for f in feats if f[1] in roads_lane_types] + [f for f in feats if f[1] in (15, 16)] + [
-        f for f in feats if f[1] in (17, 18, 19)] + [f for f in feats if 5 <= f[1] <= 13]
+    order = (
+        [f for f in feats if f[1] in roads_lane_types]
+        + [f for f in feats if f[1] in (15, 16)]
+        + [f for f in feats if f[1] in (17, 18, 19)]
+        + [f for f in feats if 5 <= f[1] <= 13]
+    )
     # lay out in WOMD priority order (lanes, lines, signs, crosswalks, bumps, edges)
     keep, used = [], 0
     for f in order:
@@ -367,12 +444,14 @@ def build_roadgraph(net: roads.RoadNetwork, capacity: int):
     for p, t, i in keep:
         m = len(p)
         dd = _dirs(p) if m > 1 else np.zeros((1, 2))
-        x[k:k + m], y[k:k + m] = p[:, 0], p[:, 1]
-        z[k:k + m] = 0.0
-        dx[k:k + m], dy[k:k + m], dz[k:k + m] = dd[:, 0], dd[:, 1], 0.0
-        types[k:k + m], ids[k:k + m], valid[k:k + m] = t, i, True
+        x[k : k + m], y[k : k + m] = p[:, 0], p[:, 1]
+        z[k : k + m] = 0.0
+        dx[k : k + m], dy[k : k + m], dz[k : k + m] = dd[:, 0], dd[:, 1], 0.0
+        types[k : k + m], ids[k : k + m], valid[k : k + m] = t, i, True
         k += m
-    return dict(x=x, y=y, z=z, dir_x=dx, dir_y=dy, dir_z=dz, types=types, ids=ids, valid=valid)
+    return dict(
+        x=x, y=y, z=z, dir_x=dx, dir_y=dy, dir_z=dz, types=types, ids=ids, valid=valid
+    )
 
 
 roads_lane_types = (1, 2, 3)
@@ -435,7 +514,12 @@ def _edge_arrays(rg):
     from scipy.spatial import cKDTree
 
     exy = xy[m].astype(np.float64)
-    return exy, d[m].astype(np.float64), rg["ids"][m], cKDTree(exy if len(exy) else np.zeros((1, 2)))
+    return (
+        exy,
+        d[m].astype(np.float64),
+        rg["ids"][m],
+        cKDTree(exy if len(exy) else np.zeros((1, 2))),
+    )
 
 
 def _offroad_steps(x, y, yaw, size, valid, edges, i):
@@ -453,7 +537,9 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
 
     last_err = None
     for attempt in range(cfg.max_attempts):
-        rng, net, sim, sdc, layout, movement, lc, sdc_lanes = _simulate(split, index, attempt, cfg)
+        rng, net, sim, sdc, layout, movement, lc, sdc_lanes = _simulate(
+            split, index, attempt, cfg
+        )
         x, y, yaw, vx, vy, valid, size = _log_arrays(sim, sdc, cfg)
         if not valid[sdc].all():
             last_err = "sdc left the map"
@@ -481,7 +567,11 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
                 valid[i] = False
                 dropped_off += 1
         pairs = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
-        if len(pairs) and (pairs[:, 1:] == sdc).any() and attempt < cfg.max_attempts - 1:
+        if (
+            len(pairs)
+            and (pairs[:, 1:] == sdc).any()
+            and attempt < cfg.max_attempts - 1
+        ):
             last_err = "sdc overlap"
             _FAILS[last_err] += 1
             continue
@@ -496,9 +586,31 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
             pairs = pairs[keep]
         break
     else:
-        raise GenerationError(f"scenario {index} of {split}: {last_err} in all attempts")
-    flat, info = _assemble(split, index, cfg, rng, net, sim, sdc, layout, movement, lc,
-                           sdc_lanes, x, y, yaw, vx, vy, valid, size, rg, evaluation)
+        raise GenerationError(
+            f"scenario {index} of {split}: {last_err} in all attempts"
+        )
+    flat, info = _assemble(
+        split,
+        index,
+        cfg,
+        rng,
+        net,
+        sim,
+        sdc,
+        layout,
+        movement,
+        lc,
+        sdc_lanes,
+        x,
+        y,
+        yaw,
+        vx,
+        vy,
+        valid,
+        size,
+        rg,
+        evaluation,
+    )
     info.attempts = attempt + 1
     info.dropped_overlap = dropped_ov
     info.dropped_offroad = dropped_off
@@ -507,8 +619,28 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
     return flat, info
 
 
-def _assemble(split, index, cfg, rng, net, sim, sdc, layout, movement, lc, sdc_lanes,
-              x, y, yaw, vx, vy, valid, size, rg, evaluation):
+def _assemble(
+    split,
+    index,
+    cfg,
+    rng,
+    net,
+    sim,
+    sdc,
+    layout,
+    movement,
+    lc,
+    sdc_lanes,
+    x,
+    y,
+    yaw,
+    vx,
+    vy,
+    valid,
+    size,
+    rg,
+    evaluation,
+):
     n = len(sim.kind)
     A = cfg.max_num_objects
     alive = valid.any(1)
@@ -516,16 +648,31 @@ def _assemble(split, index, cfg, rng, net, sim, sdc, layout, movement, lc, sdc_l
     dist10 = np.hypot(x[:, 10] - x[sdc, 10], y[:, 10] - y[sdc, 10])
     dist_any = np.where(valid, np.hypot(x - x[sdc], y - y[sdc]), np.inf).min(1)
     otype = np.array(sim.otype)
-    moved = np.array([np.ptp(x[i][valid[i]]) + np.ptp(y[i][valid[i]]) if valid[i].any() else 0.0
-                      for i in range(n)])
+    moved = np.array(
+        [
+            np.ptp(x[i][valid[i]]) + np.ptp(y[i][valid[i]]) if valid[i].any() else 0.0
+            for i in range(n)
+        ]
+    )
     cands = [i for i in range(n) if alive[i]]
     # modeled: SDC + up to 7 nearby tracks valid now and for most of the future
     modeled = [sdc]
-    pool = sorted([i for i in cands if i != sdc and cur[i] and valid[i, 10:].sum() >= 40
-                   and (moved[i] > 2.0 or dist10[i] < 25.0)], key=lambda i: dist10[i])
+    pool = sorted(
+        [
+            i
+            for i in cands
+            if i != sdc
+            and cur[i]
+            and valid[i, 10:].sum() >= 40
+            and (moved[i] > 2.0 or dist10[i] < 25.0)
+        ],
+        key=lambda i: dist10[i],
+    )
     modeled += pool[:7]
-    context = sorted([i for i in cands if i not in modeled],
-                     key=lambda i: (not cur[i], dist_any[i], -valid[i].sum()))
+    context = sorted(
+        [i for i in cands if i not in modeled],
+        key=lambda i: (not cur[i], dist_any[i], -valid[i].sum()),
+    )
     ids = rng.choice(np.arange(1, 10000), size=n, replace=False)
     modeled_sorted = sorted(modeled, key=lambda i: ids[i])
     slots = (modeled_sorted + context)[:A]
@@ -542,19 +689,29 @@ def _assemble(split, index, cfg, rng, net, sim, sdc, layout, movement, lc, sdc_l
     v[:m] = valid[sl]
     xs, ys, yaws = x.copy(), y.copy(), yaw.copy()
     if cfg.observation_noise > 0:
-        nrng = np.random.default_rng(np.random.SeedSequence([splits.get_split(split).seed, index, 99]))
+        nrng = np.random.default_rng(
+            np.random.SeedSequence([splits.get_split(split).seed, index, 99])
+        )
         noise = nrng.normal(0, cfg.observation_noise, (2,) + x.shape)
         noise[:, sdc] = 0.0
         xs = xs + noise[0]
         ys = ys + noise[1]
         yaws = yaws + noise[0] / 5.0 * (np.arange(n) != sdc)[:, None]
     yaws = (yaws + np.pi) % (2 * np.pi) - np.pi
-    traj = dict(x=pad_f(xs), y=pad_f(ys), z=pad_f(np.zeros_like(x)), vel_x=pad_f(vx),
-                vel_y=pad_f(vy), yaw=pad_f(yaws))
+    traj = dict(
+        x=pad_f(xs),
+        y=pad_f(ys),
+        z=pad_f(np.zeros_like(x)),
+        vel_x=pad_f(vx),
+        vel_y=pad_f(vy),
+        yaw=pad_f(yaws),
+    )
     for k in traj:
         traj[k] = np.where(v, traj[k], np.float32(-1.0))
     traj["valid"] = v
-    ts = np.broadcast_to((np.arange(T) * datatypes.TIMESTEP_MICROS_INTERVAL).astype(np.int32), (A, T))
+    ts = np.broadcast_to(
+        (np.arange(T) * datatypes.TIMESTEP_MICROS_INTERVAL).astype(np.int32), (A, T)
+    )
     traj["timestamp_micros"] = np.where(v, ts, np.int32(-1)).astype(np.int32)
     ever = v.any(1)
     for k, col in (("length", 0), ("width", 1), ("height", 2)):
@@ -563,9 +720,14 @@ def _assemble(split, index, cfg, rng, net, sim, sdc, layout, movement, lc, sdc_l
         a[~ever] = -1.0
         traj[k] = a
     meta = dict(
-        ids=np.full(A, -1, np.int32), object_types=np.zeros(A, np.int32),
-        is_sdc=np.zeros(A, bool), is_modeled=np.zeros(A, bool), is_valid=np.zeros(A, bool),
-        objects_of_interest=np.zeros(A, bool), is_controlled=np.zeros(A, bool))
+        ids=np.full(A, -1, np.int32),
+        object_types=np.zeros(A, np.int32),
+        is_sdc=np.zeros(A, bool),
+        is_modeled=np.zeros(A, bool),
+        is_valid=np.zeros(A, bool),
+        objects_of_interest=np.zeros(A, bool),
+        is_controlled=np.zeros(A, bool),
+    )
     meta["ids"][:m] = ids[sl]
     meta["object_types"][:m] = otype[sl]
     meta["is_sdc"][:m] = sl == sdc
@@ -576,13 +738,20 @@ def _assemble(split, index, cfg, rng, net, sim, sdc, layout, movement, lc, sdc_l
     meta["objects_of_interest"][:m] = np.isin(sl, near)
     # traffic lights
     L = cfg.num_traffic_lights
-    tl = dict(x=np.full((L, T), -1.0, np.float32), y=np.full((L, T), -1.0, np.float32),
-              z=np.full((L, T), -1.0, np.float32), state=np.zeros((L, T), np.int32),
-              lane_ids=np.full((L, T), -1, np.int32), valid=np.zeros((L, T), bool))
+    tl = dict(
+        x=np.full((L, T), -1.0, np.float32),
+        y=np.full((L, T), -1.0, np.float32),
+        z=np.full((L, T), -1.0, np.float32),
+        state=np.zeros((L, T), np.int32),
+        lane_ids=np.full((L, T), -1, np.int32),
+        valid=np.zeros((L, T), bool),
+    )
     times = np.arange(T) * traffic.DT
     for k, light in enumerate(net.lights[:L]):
         tl["x"][k], tl["y"][k], tl["z"][k] = light["xy"][0], light["xy"][1], 0.0
-        tl["state"][k] = [traffic.light_state(net.signal, light["group"], t) for t in times]
+        tl["state"][k] = [
+            traffic.light_state(net.signal, light["group"], t) for t in times
+        ]
         tl["lane_ids"][k] = light["lane"]
         tl["valid"][k] = True
     # paths
@@ -591,25 +760,51 @@ def _assemble(split, index, cfg, rng, net, sim, sdc, layout, movement, lc, sdc_l
         lane0 = sdc_lanes[0]
         ln0 = net.lane(lane0)
         starts = [lane0] + [t for t in (ln0.left, ln0.right) if t >= 0]
-        paths = expert.build_paths(net, starts, np.array([x[sdc, 0], y[sdc, 0]]),
-                                   np.stack([x[sdc], y[sdc]], -1), valid[sdc], P, Q)
+        paths = expert.build_paths(
+            net,
+            starts,
+            np.array([x[sdc, 0], y[sdc, 0]]),
+            np.stack([x[sdc], y[sdc]], -1),
+            valid[sdc],
+            P,
+            Q,
+        )
     else:
-        paths = expert.build_paths(net, [], np.zeros(2), np.zeros((T, 2)), np.zeros(T, bool), P, Q)
+        paths = expert.build_paths(
+            net, [], np.zeros(2), np.zeros((T, 2)), np.zeros(T, bool), P, Q
+        )
     sid = splits.scenario_id(split, index)
     flat = dict(
-        log={k: traj[k] for k in traj}, meta=meta, roadgraph=rg, lights=tl, paths=paths,
+        log={k: traj[k] for k in traj},
+        meta=meta,
+        roadgraph=rg,
+        lights=tl,
+        paths=paths,
         scenario_id=datatypes.encode_scenario_id(sid),
     )
     sdc_slot = int(np.nonzero(sl == sdc)[0][0])
     intent = evaluation.intention_class(
-        np.stack([traj["x"][sdc_slot], traj["y"][sdc_slot]], -1), traj["yaw"][sdc_slot],
-        v[sdc_slot])
+        np.stack([traj["x"][sdc_slot], traj["y"][sdc_slot]], -1),
+        traj["yaw"][sdc_slot],
+        v[sdc_slot],
+    )
     info = ScenarioInfo(
-        split=split, index=int(index), scenario_id=sid, layout=layout, movement=movement,
-        intention=int(intent), intention_name=evaluation.INTENTION_CLASSES[intent],
-        attempts=1, num_objects=int(ever.sum()), dropped_overlap=0, dropped_offroad=0,
-        raw_vehicle_offroad_steps=0, raw_vehicle_steps=0, sdc_lane_change=bool(lc),
-        network=net)
+        split=split,
+        index=int(index),
+        scenario_id=sid,
+        layout=layout,
+        movement=movement,
+        intention=int(intent),
+        intention_name=evaluation.INTENTION_CLASSES[intent],
+        attempts=1,
+        num_objects=int(ever.sum()),
+        dropped_overlap=0,
+        dropped_offroad=0,
+        raw_vehicle_offroad_steps=0,
+        raw_vehicle_steps=0,
+        sdc_lane_change=bool(lc),
+        network=net,
+    )
     return flat, info
 
 
@@ -617,7 +812,9 @@ def _assemble(split, index, cfg, rng, net, sim, sdc, layout, movement, lc, sdc_l
 # numpy dict <-> SimulatorState
 
 
-def state_from_flat(flat: dict, timestep: int = datatypes.CURRENT_INDEX) -> datatypes.SimulatorState:
+def state_from_flat(
+    flat: dict, timestep: int = datatypes.CURRENT_INDEX
+) -> datatypes.SimulatorState:
     """Builds a `SimulatorState` (any leading batch dims) from `generate_flat` arrays.
 
     The sim trajectory equals the log up to `timestep` and holds sentinels after.
@@ -656,7 +853,9 @@ def stack_flat(flats: list) -> dict:
     return out
 
 
-def generate_scenario(split: str, index: int, config: SyntheticConfig = SyntheticConfig()):
+def generate_scenario(
+    split: str, index: int, config: SyntheticConfig = SyntheticConfig()
+):
     """Scenario `index` of `split` -> `(SimulatorState, ScenarioInfo)`.
 
     Deterministic: the same `(split, index, config)` gives bit-identical arrays.
@@ -665,9 +864,13 @@ def generate_scenario(split: str, index: int, config: SyntheticConfig = Syntheti
     return state_from_flat(flat), info
 
 
-def generate_batch(split: str, indices, config: SyntheticConfig = SyntheticConfig(),
-                   num_workers: int = 0):
-    """Scenarios `indices` of `split` -> `(SimulatorState with leading B, [ScenarioInfo])`.
+def generate_batch(
+    split: str,
+    indices,
+    config: SyntheticConfig = SyntheticConfig(),
+    num_workers: int = 0,
+):
+    """Scenes `indices` of `split` -> `(SimulatorState (B, ...), [ScenarioInfo])`.
 
     `num_workers > 0` generates in a process pool (same results as serial).
     """
@@ -678,8 +881,14 @@ def generate_batch(split: str, indices, config: SyntheticConfig = SyntheticConfi
 
         ctx = mp.get_context("spawn")
         with cf.ProcessPoolExecutor(num_workers, mp_context=ctx) as ex:
-            res = list(ex.map(_flat_no_net, [split] * len(indices), indices,
-                              [config] * len(indices)))
+            res = list(
+                ex.map(
+                    _flat_no_net,
+                    [split] * len(indices),
+                    indices,
+                    [config] * len(indices),
+                )
+            )
     else:
         res = [generate_flat(split, i, config) for i in indices]
     flats = [r[0] for r in res]

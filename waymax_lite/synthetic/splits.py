@@ -28,7 +28,9 @@ def get_split(name: str) -> Split:
     try:
         return SPLITS[name]
     except KeyError:
-        raise ValueError(f"unknown split {name!r}; expected one of {sorted(SPLITS)}") from None
+        raise ValueError(
+            f"unknown split {name!r}; expected one of {sorted(SPLITS)}"
+        ) from None
 
 
 def scenario_rng(split: str, index: int, attempt: int = 0) -> np.random.Generator:
@@ -36,7 +38,9 @@ def scenario_rng(split: str, index: int, attempt: int = 0) -> np.random.Generato
     sp = get_split(split)
     index = int(index)
     if index < 0 or (sp.size is not None and index >= sp.size):
-        raise IndexError(f"index {index} out of range for split {split!r} (size {sp.size})")
+        raise IndexError(
+            f"index {index} out of range for split {split!r} (size {sp.size})"
+        )
     entropy = [sp.seed, index] if attempt == 0 else [sp.seed, index, int(attempt)]
     return np.random.default_rng(np.random.SeedSequence(entropy))
 

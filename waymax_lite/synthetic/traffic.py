@@ -89,8 +89,16 @@ def build_route(net: roads.RoadNetwork, lane_ids: list, a_lat=2.0) -> Route:
             events.append((end, "conflict", lane_ids[m + 1]))
         if m + 1 == len(lane_ids) and ln.dead_end:
             events.append((end, "dead", lid))
-    return Route(list(lane_ids), offsets, rxy, roads.headings(rxy), lane_of[idx], vlim,
-                 length, events)
+    return Route(
+        list(lane_ids),
+        offsets,
+        rxy,
+        roads.headings(rxy),
+        lane_of[idx],
+        vlim,
+        length,
+        events,
+    )
 
 
 def random_chain(net, lane_id, rng, prefer=None, min_len=700.0, max_lanes=12):
@@ -110,9 +118,19 @@ def random_chain(net, lane_id, rng, prefer=None, min_len=700.0, max_lanes=12):
         if choice is None:
             if len(succ) > 1:
                 # default mix: mostly straight
-                w = np.array([{"straight": 3.0, "left": 1.0, "right": 1.2, "uturn": 0.05,
-                               "ring": 2.0, "exit": 1.0}.get(net.lane(s).movement, 1.0)
-                              for s in succ])
+                w = np.array(
+                    [
+                        {
+                            "straight": 3.0,
+                            "left": 1.0,
+                            "right": 1.2,
+                            "uturn": 0.05,
+                            "ring": 2.0,
+                            "exit": 1.0,
+                        }.get(net.lane(s).movement, 1.0)
+                        for s in succ
+                    ]
+                )
                 choice = succ[int(rng.choice(len(succ), p=w / w.sum()))]
             else:
                 choice = succ[0]
@@ -144,14 +162,34 @@ class Params:
 
 def sample_params(rng, kind, sdc=False):
     if sdc:
-        return Params(float(rng.uniform(0.9, 1.02)), float(rng.uniform(1.5, 2.1)), 3.0,
-                      float(rng.uniform(1.2, 1.7)), 2.0, 0.55, 5.0, 1.2, 0.5, 1.8)
+        return Params(
+            float(rng.uniform(0.9, 1.02)),
+            float(rng.uniform(1.5, 2.1)),
+            3.0,
+            float(rng.uniform(1.2, 1.7)),
+            2.0,
+            0.55,
+            5.0,
+            1.2,
+            0.5,
+            1.8,
+        )
     if kind == CYCLIST:
-        return Params(float(rng.uniform(0.6, 1.0)), 1.2, 1.5, 1.0, 2.0, 0.3, 5.0, 2.0, 0.2, 2.0)
-    return Params(float(rng.uniform(0.85, 1.12)), float(rng.uniform(1.1, 2.0)),
-                  float(rng.uniform(2.0, 3.0)), float(rng.uniform(1.2, 2.2)),
-                  float(rng.uniform(2.0, 3.0)), 0.35, float(rng.uniform(4.0, 5.5)), 2.0,
-                  float(rng.uniform(0.1, 0.5)), float(rng.uniform(1.8, 2.6)))
+        return Params(
+            float(rng.uniform(0.6, 1.0)), 1.2, 1.5, 1.0, 2.0, 0.3, 5.0, 2.0, 0.2, 2.0
+        )
+    return Params(
+        float(rng.uniform(0.85, 1.12)),
+        float(rng.uniform(1.1, 2.0)),
+        float(rng.uniform(2.0, 3.0)),
+        float(rng.uniform(1.2, 2.2)),
+        float(rng.uniform(2.0, 3.0)),
+        0.35,
+        float(rng.uniform(4.0, 5.5)),
+        2.0,
+        float(rng.uniform(0.1, 0.5)),
+        float(rng.uniform(1.8, 2.6)),
+    )
 
 
 def idm(v, v0, gap, dv, p: Params, s0=None):
@@ -298,7 +336,7 @@ class Sim:
         return n, act, pose, size
 
     def _windows(self, movers):
-        """Look-ahead samples of every mover: xy (M, W, 2), heading, lane, vlim, valid."""
+        """Look-ahead samples of movers: xy (M, W, 2), heading, lane, vlim, valid."""
         mv = np.asarray(movers, int)
         k0 = (np.array([self.s[i] for i in movers]) / DS).astype(int)
         idx = k0[:, None] + STRIDE * np.arange(WIN)[None]
@@ -306,8 +344,13 @@ class Sim:
         valid = idx < ln
         idx = np.minimum(idx, ln - 1)
         rows = mv[:, None]
-        return (self.R_xy[rows, idx], self.R_h[rows, idx], self.R_lane[rows, idx],
-                self.R_vlim[rows, idx], valid)
+        return (
+            self.R_xy[rows, idx],
+            self.R_h[rows, idx],
+            self.R_lane[rows, idx],
+            self.R_vlim[rows, idx],
+            valid,
+        )
 
     def lane_of(self, i):
         r = self.route[i]
@@ -320,7 +363,11 @@ class Sim:
         mv = np.array(movers, int)
         obst = np.nonzero(act)[0]
         self._lane_now = np.array(
-            [self.lane_of(j) if (self.kind[j] == MOVER and act[j]) else -2 for j in range(n)])
+            [
+                self.lane_of(j) if (self.kind[j] == MOVER and act[j]) else -2
+                for j in range(n)
+            ]
+        )
         W = self._windows(movers) if movers else None
         gap_lead = np.full(n, np.inf)
         v_lead = np.zeros(n)
@@ -338,7 +385,7 @@ class Sim:
         for i in movers:
             self.acc[i] = acc[i]
         step_no = int(round(self.t / DT))
-        for r_i, i in enumerate(movers):
+        for i in movers:
             if (step_no + i) % 10 == 0:
                 self._mobil(i, acc, gap_lead, v_lead)
         for i in movers:
@@ -374,7 +421,14 @@ class Sim:
             near |= np.sqrt(d2c[np.arange(len(pi)), kk]) < reach
             kc.append(kk)
         sel = near
-        pi, pj, i_g, ped, cj, cjp = pi[sel], pj[sel], i_g[sel], ped[sel], cj[sel], cjp[sel]
+        pi, pj, i_g, ped, cj, cjp = (
+            pi[sel],
+            pj[sel],
+            i_g[sel],
+            ped[sel],
+            cj[sel],
+            cjp[sel],
+        )
         kc = [kk[sel] for kk in kc]
         if len(pi) == 0:
             return gap_lead, v_lead
@@ -387,7 +441,7 @@ class Sim:
         dpsi_base = pose[pj, 2]
         hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
         vj_xy = pose[pj, 3:5]
-        for c, kk in list(zip((cj, cjp), kc))[: (2 if ped.any() else 1)]:
+        for c, kk in list(zip((cj, cjp), kc, strict=False))[: (2 if ped.any() else 1)]:
             widx = np.clip(kk[:, None] * 6 + local[None], 0, WIN - 1)  # (P, 13)
             rel = c[:, None, :] - wxy[pi[:, None], widx]
             d2 = np.einsum("pwk,pwk->pw", rel, rel)
@@ -440,7 +494,7 @@ class Sim:
         """Whether mover i may enter junction lane `lane_c` now."""
         p_c = self.lane_prio[lane_c]
         p = self.params[i]
-        for b, s_c, s_b in self.net.conflicts[lane_c]:
+        for b, _s_c, s_b in self.net.conflicts[lane_c]:
             p_b = self.lane_prio[b]
             for j in range(len(self.kind)):
                 if j == i or not self.active[j] or self.kind[j] != MOVER:
@@ -549,7 +603,11 @@ class Sim:
     # -- lane changes ---------------------------------------------------------
 
     def _mobil(self, i, acc, gap_lead, v_lead):
-        if self.lc[i] is not None or self.otype[i] != VEHICLE or self.commit[i] is not None:
+        if (
+            self.lc[i] is not None
+            or self.otype[i] != VEHICLE
+            or self.commit[i] is not None
+        ):
             return
         lid = self.lane_of(i)
         ln = self.net.lane(lid)
@@ -658,7 +716,11 @@ class Sim:
                 v = 0.0
             elif self.ped_wait[i] > 0:
                 self.ped_wait[i] -= DT
-            elif sidewalk or s > path.start_s + 0.05 or self._ped_safe(path, W, mv, pose, size):
+            elif (
+                sidewalk
+                or s > path.start_s + 0.05
+                or self._ped_safe(path, W, mv, pose, size)
+            ):
                 v = speed
             self.s[i] = min(s + v * DT, cum[-1])
             self.pose[i] = self._ped_pose(i, v)
