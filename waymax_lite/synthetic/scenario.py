@@ -555,17 +555,19 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
         n = len(sim.kind)
         otype = np.array(sim.otype)
         # vehicles offroad (raw rate) -> removed
-        raw_off = raw_steps = 0
-        dropped_off = 0
-        for i in range(n):
-            if i == sdc or otype[i] != traffic.VEHICLE or not valid[i].any():
-                continue
-            o, _ = _offroad_steps(x, y, yaw, size, valid, edges, i)
-            raw_off += int(o.sum())
-            raw_steps += len(o)
-            if o.any():
-                valid[i] = False
-                dropped_off += 1
+        veh = np.array([i != sdc and otype[i] == traffic.VEHICLE for i in range(n)])
+        m = valid & veh[:, None]
+        raw_steps = int(m.sum())
+        raw_off = dropped_off = 0
+        if raw_steps and len(edges[0]):
+            ii, tt = np.nonzero(m)
+            c = _corners(x[ii, tt], y[ii, tt], yaw[ii, tt], size[ii, 0], size[ii, 1])
+            sd = edge_signed_distance(c.reshape(-1, 2), edges).reshape(-1, 4)
+            off_steps = (sd > 0).any(1)
+            raw_off = int(off_steps.sum())
+            bad = np.unique(ii[off_steps])
+            valid[bad] = False
+            dropped_off = len(bad)
         pairs = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
         if (
             len(pairs)
