@@ -358,7 +358,48 @@ def ld_progression(state: datatypes.SimulatorState) -> MetricResult:
     return _result(jnp.where(arrived, 1.0, ratio), cur.valid[sdc])
 
 
-def route_progression(state: datatypes.SimulatorState) -> MetricResult:
+@struct.dataclass
+class RouteTable:
+    """Per-scenario constants of `route_progression`, computed once.
+
+    Attributes:
+      s_start: `(P,)` arc length on each path of its point nearest to log[0].
+      s_end: `(P,)` same for the SDC's last log point.
+      candidate: `(P, Q)` valid on-route path points.
+    """
+
+    s_start: jax.Array  # [P]
+    s_end: jax.Array  # [P]
+    candidate: jax.Array  # [P, Q] bool
+
+
+def _nearest_on_paths(paths: datatypes.Paths, xy: jax.Array, mask: jax.Array):
+    """Per path: squared distance and arc length of the point nearest to `xy`."""
+    d2 = (paths.x - xy[0]) ** 2 + (paths.y - xy[1]) ** 2
+    d2 = jnp.where(mask, d2, jnp.inf)  # (P, Q)
+    best = jnp.min(d2, axis=-1, keepdims=True)
+    # min-and-match instead of argmin: variadic reductions are slow on XLA:CPU.
+    iota = jax.lax.broadcasted_iota(jnp.int32, d2.shape, 1)
+    idx = jnp.min(jnp.where(d2 == best, iota, d2.shape[-1] - 1), axis=-1)
+    s = jnp.take_along_axis(paths.arc_length, idx[:, None], axis=-1)[:, 0]
+    return best[:, 0], s
+
+
+def prepare_route_table(state: datatypes.SimulatorState) -> RouteTable:
+    """The scenario constants of `route_progression` (unbatched state)."""
+    paths = state.sdc_paths
+    sdc = _sdc_index(state)
+    log_xy = state.log_trajectory.xy[sdc]
+    _, s_start = _nearest_on_paths(paths, log_xy[0], paths.valid)
+    _, s_end = _nearest_on_paths(paths, log_xy[-1], paths.valid)
+    return RouteTable(
+        s_start=s_start, s_end=s_end, candidate=paths.valid & paths.on_route
+    )
+
+
+def route_progression(
+    state: datatypes.SimulatorState, table: RouteTable | None = None
+) -> MetricResult:
     """Waymax route progress of the SDC along its on-route `sdc_paths` (uncapped).
 
     Reference path = the on-route path holding the valid point nearest to the SDC's
@@ -366,30 +407,36 @@ def route_progression(state: datatypes.SimulatorState) -> MetricResult:
     progress = `(s(cur) - s(log[0])) / (s(log[-1]) - s(log[0]))`, 1 if the
     denominator is 0. Not clipped.
 
+    Args:
+      state: unbatched state.
+      table: `prepare_route_table(state)`, to compute the scenario constants once
+        per rollout instead of every step (same result).
+
     Returns:
       `()` progress; 0 and invalid when no valid on-route path exists; otherwise
       valid = SDC sim valid at `timestep`.
     """
+    if table is None:
+        table = prepare_route_table(state)
     paths = state.sdc_paths
     sdc = _sdc_index(state)
     cur = _current(state.sim_trajectory, state.timestep)
     cur_xy = cur.xy[sdc]
-    cand = paths.valid & paths.on_route  # (P, Q)
-    pxy = paths.xy  # (P, Q, 2)
-    d = jnp.where(cand, jnp.linalg.norm(pxy - cur_xy, axis=-1), jnp.inf)
-    ref = jnp.argmin(d.reshape(-1)) // d.shape[-1]
-    ref_xy, ref_valid, ref_s = pxy[ref], paths.valid[ref], paths.arc_length[ref]
-
-    def s_of(xy):
-        dd = jnp.where(ref_valid, jnp.linalg.norm(ref_xy - xy, axis=-1), jnp.inf)
-        return ref_s[jnp.argmin(dd)]
-
-    log_xy = state.log_trajectory.xy[sdc]
-    s_cur, s_start, s_end = s_of(cur_xy), s_of(log_xy[0]), s_of(log_xy[-1])
+    # s(cur) on every path (valid points), then pick the reference path: the
+    # on-route path whose on-route points come nearest.
+    _, s_all = _nearest_on_paths(paths, cur_xy, paths.valid)
+    d2 = (paths.x - cur_xy[0]) ** 2 + (paths.y - cur_xy[1]) ** 2
+    d_route = jnp.min(jnp.where(table.candidate, d2, jnp.inf), axis=-1)
+    num_paths = d_route.shape[0]
+    best = jnp.min(d_route)
+    ref = jnp.min(jnp.where(d_route == best, jnp.arange(num_paths), num_paths - 1))
+    onehot = jnp.arange(num_paths) == ref
+    pick = lambda v: jnp.sum(jnp.where(onehot, v, 0.0))
+    s_cur, s_start, s_end = pick(s_all), pick(table.s_start), pick(table.s_end)
     denom = s_end - s_start
     zero = denom == 0
     progress = jnp.where(zero, 1.0, (s_cur - s_start) / jnp.where(zero, 1.0, denom))
-    has_path = jnp.any(cand)
+    has_path = jnp.any(table.candidate)
     return _result(jnp.where(has_path, progress, 0.0), has_path & cur.valid[sdc])
 
 
@@ -398,13 +445,16 @@ def route_progression(state: datatypes.SimulatorState) -> MetricResult:
 
 
 def sdc_metrics(
-    state: datatypes.SimulatorState, road_edges: datatypes.RoadgraphPoints
+    state: datatypes.SimulatorState,
+    road_edges: datatypes.RoadgraphPoints,
+    route_table: RouteTable | None = None,
 ) -> dict[str, MetricResult]:
     """The SDC metrics scored at every pre-step state of a rollout.
 
     Args:
       state: unbatched state.
       road_edges: `prefilter_road_edges(state0)` of this scenario.
+      route_table: `prepare_route_table(state0)` of this scenario (optional).
 
     Returns:
       `{"overlap", "offroad", "progression" (LD), "route_progression"}`, each a
@@ -414,7 +464,7 @@ def sdc_metrics(
         "overlap": sdc_overlap(state),
         "offroad": sdc_offroad(state, road_edges),
         "progression": ld_progression(state),
-        "route_progression": route_progression(state),
+        "route_progression": route_progression(state, route_table),
     }
 
 

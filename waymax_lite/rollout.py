@@ -102,8 +102,8 @@ def sim_agents_actor(config: RolloutConfig) -> _agents.Actor:
     return _agents.log_playback_actor(_agents.non_sdc_mask)
 
 
-def _score(state, road_edges) -> StepMetrics:
-    result = metrics.sdc_metrics(state, road_edges)
+def _score(state, road_edges, route_table) -> StepMetrics:
+    result = metrics.sdc_metrics(state, road_edges, route_table)
     return StepMetrics(
         timestep=state.timestep,
         overlap=result["overlap"].value > 0,
@@ -137,14 +137,18 @@ def rollout(
         rng = jax.random.key(0)
     state = simulator.reset(scenario)
     others = sim_agents_actor(config)
+    # Scenario constants of the metrics, computed once instead of every step.
     road_edges = metrics.prefilter_road_edges(state, config.road_edge_points)
+    route_table = metrics.prepare_route_table(state)
     init_rng, rng = jax.random.split(rng)
     carry0 = (state, sdc_actor.init(init_rng, state), others.init(init_rng, state), rng)
 
     def step(carry, _):
         state, sdc_state, other_state, rng = carry
         rng, sdc_rng, other_rng = jax.random.split(rng, 3)
-        scored = _score(state, road_edges) if config.compute_metrics else None
+        scored = (
+            _score(state, road_edges, route_table) if config.compute_metrics else None
+        )
         sdc_out = sdc_actor.select_action(params, state, sdc_state, sdc_rng)
         other_out = others.select_action(None, state, other_state, other_rng)
         # The SDC actor is merged last so it always wins on the SDC row.
@@ -158,7 +162,7 @@ def rollout(
         step, carry0, xs=None, length=config.num_steps
     )
     if config.compute_metrics and config.score_final_state:
-        last = _score(final, road_edges)
+        last = _score(final, road_edges, route_table)
         scored = jax.tree.map(
             lambda seq, x: jnp.concatenate([seq, x[None]], 0), scored, last
         )
