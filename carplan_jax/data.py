@@ -585,6 +585,11 @@ def make_run_data(
             )
         eval_source = ("synthetic-holdout", {**syn_key, "n": eval_n}, eval_states)
     else:
+        if not tc.data_path:
+            raise DataError(
+                f"train.data_source={tc.data_source!r} needs train.data_path "
+                "(a glob of files)"
+            )
         if tc.data_source == "shards":
             load = load_shard_states
         else:

@@ -119,10 +119,6 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.data_source={self.data_source!r} not in {DATA_SOURCES}"
             )
-        if self.data_source != "synthetic" and not self.data_path:
-            raise ValueError(
-                f"TrainConfig.data_source={self.data_source!r} needs train.data_path"
-            )
 
 
 class TrainingError(RuntimeError):

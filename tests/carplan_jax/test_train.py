@@ -356,8 +356,6 @@ def test_batch_must_divide_by_devices(tmp_path):
 def test_train_config_validation():
     with pytest.raises(ValueError, match="data_source"):
         train.TrainConfig(data_source="tfds")
-    with pytest.raises(ValueError, match="data_path"):
-        train.TrainConfig(data_source="womd")
     with pytest.raises(ValueError, match="batch_size"):
         train.TrainConfig(batch_size=0)
 
@@ -483,9 +481,150 @@ def _safe_log(path: pathlib.Path) -> list[dict]:
     return out
 
 
+# ----------------------------------------------------------------------------
+# The CarPLAN `tiny` config end to end (real model, features, synthetic data).
+
+_TINY_SET = [
+    # A pool as large as the batch, unshuffled: every step sees the same batch.
+    "train.synthetic_pool=4",
+    "train.shuffle=false",
+    "train.batch_size=4",
+    "train.eval_size=4",
+    "train.eval_batch_size=4",
+    "train.eval_every=0",
+    "train.ckpt_every=2",
+    "train.num_steps=5",
+    "train.log_every=1",
+]
+
+
+def _child_carplan(workdir: str, out: str) -> None:
+    """Tiny CarPLAN: 3 steps, then resume to 5 via the CLI."""
+    sets = _TINY_SET + [f"train.cache_dir={workdir}/cache"]
+    cfg = train.load_config("tiny", sets)
+    run = pathlib.Path(workdir) / "run"
+    t0 = time.perf_counter()
+    first = train.train(cfg, run, progress=False, stop_after=3)
+    t1 = time.perf_counter()
+    argv = ["train", "--config", "tiny", "--workdir", str(run), "--no-progress"]
+    for item in sets:
+        argv += ["--set", item]
+    rc = train.main(argv)
+    t2 = time.perf_counter()
+    pathlib.Path(out).write_text(
+        json.dumps({"first": first["step"], "rc": rc, "times": [t1 - t0, t2 - t1]})
+    )
+
+
+@pytest.mark.slow
+def test_tiny_carplan_trains_resumes_and_exports(tmp_path):
+    out = tmp_path / "out.json"
+    env = _child_env(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla_cache"))
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+    subprocess.run(
+        [sys.executable, str(THIS), "carplan", str(tmp_path), str(out)],
+        env=env,
+        cwd=ROOT,
+        check=True,
+        timeout=540,
+    )
+    res = json.loads(out.read_text())
+    assert res["first"] == 3 and res["rc"] == 0
+    run = tmp_path / "run"
+    log = _read_log(run)
+    resume = [e for e in log if e["event"] == "resume"]
+    assert len(resume) == 1 and resume[0]["step"] == 3
+    train_steps = [e for e in log if e["event"] == "train"]
+    assert [e["step"] for e in train_steps] == [1, 2, 3, 4, 5]
+    for e in train_steps:
+        for term in ("loss", "reg", "cls", "disp", "bal", "grad_norm", "lr"):
+            assert np.isfinite(e[term]), (term, e)
+    # The same batch every step: the loss goes down.
+    losses = [e["loss"] for e in train_steps]
+    assert losses[-1] < losses[0], losses
+    val = [e for e in log if e["event"] == "val"]
+    assert val and {
+        "val/ade",
+        "val/fde",
+        "val/min_ade",
+        "val/score_acc",
+        "val/disp",
+        "val/moe_load_max",
+    } <= set(val[-1])
+    assert val[-1]["val/min_ade"] <= val[-1]["val/ade"] + 1e-6
+    params, cfg = checkpointing.load_policy(run / "policy")
+    assert "disp_head" not in params and set(params) >= {"encoder", "decoder"}
+    assert cfg["model"]["dim"] == 16
+    print("child times (first run, resumed run):", res["times"])
+
+
+def test_cli_rejects_a_bad_config_key(tmp_path, capsys):
+    rc = train.main(
+        [
+            "train",
+            "--config",
+            "tiny",
+            "--workdir",
+            str(tmp_path),
+            "--set",
+            "model.no_such_key=3",
+        ]
+    )
+    assert rc == 2
+    assert "model.no_such_key" in capsys.readouterr().err
+
+
+def test_cli_reports_an_unreadable_data_path(tmp_path, capsys):
+    rc = train.main(
+        [
+            "--config",
+            "tiny",
+            "--workdir",
+            str(tmp_path),
+            "--set",
+            "train.data_source=womd",
+            "--set",
+            f"train.data_path={tmp_path}/missing-*.tfrecord",
+        ]
+    )
+    assert rc == 1
+    err = capsys.readouterr().err
+    assert "missing-*.tfrecord" in err and "no readable data files" in err
+
+
+def test_cli_config_mismatch_message_names_keys():
+    from carplan_jax import config as _config
+
+    saved = train.config_to_dict(train.load_config("tiny", []))
+    current = train.config_to_dict(
+        train.load_config("tiny", ["model.dim=32", "train.num_steps=99"])
+    )
+    with pytest.raises(
+        train.TrainingError, match=r"model\.dim: checkpoint 16 != config 32"
+    ):
+        train.check_resume_config(saved, current)
+    notes = train.check_resume_config(
+        saved, train.config_to_dict(train.load_config("tiny", ["train.num_steps=99"]))
+    )
+    assert notes == ["train.num_steps: 10 -> 99"]
+    assert _config.PRESETS
+
+
+def test_load_config_accepts_names_and_paths():
+    a = train.load_config("tiny", [])
+    b = train.load_config("configs/tiny.py", [])
+    c = train.load_config(str(ROOT / "configs" / "tiny.py"), ["train.seed=3"])
+    assert a == b and c.train.seed == 3
+    assert isinstance(a.train, train.TrainConfig)
+    assert isinstance(a.optim, optim.OptimConfig)
+
+
 if __name__ == "__main__":
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
     if sys.argv[1] == "devices":
         _child_devices(sys.argv[2])
     elif sys.argv[1] == "train":
         _child_train(sys.argv[2], sys.argv[3])
+    elif sys.argv[1] == "carplan":
+        _child_carplan(sys.argv[2], sys.argv[3])
