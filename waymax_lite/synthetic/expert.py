@@ -54,16 +54,22 @@ def travel_lanes(net, incoming_only=False):
 def choose_sdc_start(net: roads.RoadNetwork, rng: np.random.Generator, warmup_s: float):
     """Picks the SDC's lane, arc length on it and its lane sequence.
 
-    Returns `(lane_sequence, s_on_first_lane, movement)`.
+    Returns `(lane_sequence, s_on_first_lane, movement, waiting)`; `waiting`
+    means the SDC starts stopped at the stop line.
     """
     junction = any(ln.junction for ln in net.lanes)
     cands = travel_lanes(net, incoming_only=junction)
     cands = [ln for ln in cands if ln.length > 30.0]
     lane = cands[int(rng.integers(len(cands)))]
+    waiting = False
     if junction:
-        # Somewhere upstream of the stop line after the warm-up drive.
+        # Somewhere upstream of the stop line after the warm-up drive, or (for
+        # signalised / stop-sign approaches) already waiting at the line.
         v = lane.speed_limit
         before = float(rng.uniform(0.0, 35.0)) + 0.6 * v * warmup_s
+        if lane.control in ("light", "stop") and rng.random() < 0.3:
+            waiting = True
+            before = float(rng.uniform(3.2, 4.0))
         s = max(2.0, lane.length - before)
     else:
         s = float(rng.uniform(0.08, 0.3) * lane.length)
@@ -85,7 +91,7 @@ def choose_sdc_start(net: roads.RoadNetwork, rng: np.random.Generator, warmup_s:
     ]
     pick = [r for r, m in zip(routes, mvs, strict=False) if m == kind]
     lanes = pick[int(rng.integers(len(pick)))]
-    return lanes, s, kind
+    return lanes, s, kind, waiting
 
 
 def lane_change_intent(net, lane_id, rng):

@@ -123,6 +123,34 @@ def turn_connector(p0, h0, p1, h1, radius):
     )
 
 
+def uturn_connector(p0, h0, p1, radius=5.0, straight=4.0):
+    """A U-turn "bulb": straight, right arc, left arc, right arc, straight back.
+
+    Starts at `p0` heading `h0` and ends at `p1` heading `h0 + pi`, where `p1`
+    lies `sep` metres to the left of `p0`. Arcs of `radius` (curvature 1/radius).
+    """
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    u = np.array([np.cos(h0), np.sin(h0)])
+    n = np.array([-u[1], u[0]])
+    sep = float(np.dot(p1 - p0, n))
+    c = (sep / (2 * radius) + 1) / 2
+    if not (0.0 < c < 1.0):
+        return None
+    beta = float(np.arccos(c))
+    pts = [np.zeros(2), np.array([straight, 0.0])]
+    pos, head = np.array([straight, 0.0]), 0.0
+    for sgn, ang in ((-1, beta), (1, np.pi + 2 * beta), (-1, beta)):
+        m = max(int(ang * radius / 0.25), 4)
+        for t in np.linspace(ang / m, ang, m):
+            hh = head + sgn * t
+            cen = pos + sgn * radius * np.array([-np.sin(head), np.cos(head)])
+            pts.append(cen + sgn * radius * np.array([np.sin(hh), -np.cos(hh)]))
+        pos, head = pts[-1], head + sgn * ang
+    local = np.array(pts)
+    local = np.concatenate([local, [[0.0, sep]]])
+    return p0 + local[:, :1] * u + local[:, 1:] * n
+
+
 def _line_intersection(p, u, q, v):
     """Intersection of lines p + a u and q + b v (None when parallel)."""
     m = np.array([[u[0], -v[0]], [u[1], -v[1]]])
@@ -757,7 +785,7 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                 mv = _movement(h_in, ang[j])
                 if j == i:
                     mv = "uturn"
-                    if layout != "four_way" or len(ins) < 2:
+                    if layout != "four_way":
                         continue
                 if mv == "straight":
                     thr = list(range(len(ins)))
@@ -786,7 +814,23 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                     else:
                         k0 = k1 = 0.42 * chord
                     xy = None
-                    if mv in ("left", "right"):
+                    if mv == "uturn":
+                        xy = uturn_connector(
+                            p0,
+                            h0,
+                            p1,
+                            float(rng.uniform(4.6, 5.4)),
+                            straight=float(s_stop[i] + 0.5 * mouth[i]),
+                        )
+                        if xy is None:
+                            continue
+                        kerb = np.concatenate([e for e, _ in b.net.edges])
+                        if (
+                            np.linalg.norm(xy[:, None] - kerb[None], axis=-1).min()
+                            < 2.6
+                        ):
+                            continue
+                    elif mv in ("left", "right"):
                         margin = (
                             w_l[i] - (len(ins) - 0.5) * lane_w if mv == "right" else 0.0
                         )
@@ -797,7 +841,10 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                         xy = turn_connector(p0, h0, p1, h1, rad)
                     if xy is None:
                         xy = bezier(p0, h0, p1, h1, k0, k1, n=80)
-                    if np.abs(curvature(resample(xy, 1.0))).max() > 0.28:
+                    if (
+                        np.abs(curvature(resample(xy, 1.0))).max() > 0.28
+                        and mv != "uturn"
+                    ):
                         continue
                     prio = 2
                     if layout == "t_junction":

@@ -140,15 +140,16 @@ def _far_from(xy, length, placed, extra=4.0):
 
 def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
     warm_s = cfg.warmup_steps * traffic.DT
-    lanes, s_sdc, movement = expert.choose_sdc_start(net, rng, warm_s)
+    lanes, s_sdc, movement, waiting = expert.choose_sdc_start(net, rng, warm_s)
     sdc_size = (float(rng.uniform(4.6, 5.2)), float(rng.uniform(1.9, 2.1)), 1.7)
     sdc_params = traffic.sample_params(rng, traffic.VEHICLE, sdc=True)
     # extend the chosen sequence so the SDC never runs out of road
     tail = traffic.random_chain(net, lanes[-1], rng)[1:] if len(lanes) < 10 else []
     route = traffic.build_route(net, lanes + tail, a_lat=sdc_params.a_lat)
     lim = net.lane(lanes[0]).speed_limit
-    v_sdc = float(lim * rng.uniform(0.5, 0.95))
+    v_sdc = 0.0 if waiting else float(lim * rng.uniform(0.5, 0.95))
     sdc = sim.add_mover(route, s_sdc, v_sdc, sdc_size, traffic.VEHICLE, sdc_params)
+    sim.is_sdc = sdc
     if net.signal is not None:
         # Bias the signal phase so the SDC's approach often turns green soon.
         groups = [
@@ -160,7 +161,9 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
             sg = net.signal
             period = sg["green"] + sg["yellow"] + sg["all_red"]
             cycle = period * sg["groups"]
-            x = float(rng.uniform(-25.0, sg["green"]))
+            x = float(rng.uniform(-12.0, sg["green"]))
+            if waiting:
+                x = float(rng.uniform(-30.0, -4.0))  # red for a while longer
             # phase time of the SDC's group at log start t=0
             sg["offset"] = float((x + groups[0] * period) % cycle)
     side = expert.lane_change_intent(net, lanes[0], rng)
@@ -226,9 +229,11 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
     # Pedestrians.
     for path in net.ped_paths:
         n_p = int(rng.choice([0, 1, 2, 3], p=[0.25, 0.4, 0.25, 0.1]))
-        for _ in range(n_p):
+        # distinct lateral lanes across the crosswalk so pedestrians never collide
+        lats = rng.permutation([-1.5, -0.5, 0.5, 1.5])[:n_p]
+        for lat in lats:
             xy = path.xy
-            lat = float(rng.uniform(-1.0, 1.0))
+            lat = float(lat + rng.uniform(-0.1, 0.1))
             d = xy[-1] - xy[0]
             nrm = np.array([-d[1], d[0]]) / np.linalg.norm(d)
             shifted = xy + lat * nrm
@@ -248,7 +253,7 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
                 p,
                 s0,
                 float(rng.uniform(1.1, 1.6)),
-                (float(rng.uniform(0.5, 0.9)),) * 2 + (1.7,),
+                (float(rng.uniform(0.5, 0.8)),) * 2 + (1.7,),
                 wait=float(rng.uniform(0.0, 8.0)),
             )
     for sw in net.sidewalks:

@@ -230,6 +230,7 @@ class Sim:
         self.left_scene = []
         self.acc = []
         self.history = []
+        self.is_sdc = -1
         cap = 64
         self.R_xy = np.zeros((cap, MAX_ROUTE, 2))
         self.R_h = np.zeros((cap, MAX_ROUTE))
@@ -541,7 +542,8 @@ class Sim:
                     if d < v * v / (2 * 2.5) + 2.0:
                         self.go_light[i] = s_e
                 elif st == 5:
-                    if d < v * v / (2 * 3.5) + 0.5 and v > 1.0:
+                    b_go = 2.5 if i == self.is_sdc else 3.5
+                    if d < v * v / (2 * b_go) + 0.5 and v > 1.0:
                         self.go_light[i] = s_e
                     else:
                         stop = True
@@ -571,7 +573,7 @@ class Sim:
                 a = min(a, idm(v, v0, d - 0.5, v, p, s0=0.5))
                 if blocked_at is None:
                     blocked_at = s_e
-        return float(np.clip(a, -7.5, p.a))
+        return float(np.clip(a, -4.5 if i == self.is_sdc else -7.5, p.a))
 
     def _integrate(self, i, a):
         v = self.v[i]
