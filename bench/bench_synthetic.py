@@ -2,8 +2,10 @@
 
 Measures, at the default `SyntheticConfig` sizes: scenarios/s generated
 single-threaded (host numpy, including the SimulatorState conversion), the
-time of one batch of 32 (serial, and with a 2-process pool), and the CPU time
-per scene.
+CPU time per scene, the time of one batch of 32 (serial; with a fresh 2-process
+pool, start-up included) and the steady-state time per batch of the persistent
+pool of `iterate_batches` (the training stream). Wall times depend on the load
+of the machine, which is printed.
 
 Usage: python bench/bench_synthetic.py [--num 40] [--batch 32] [--workers 2]
 """
@@ -36,13 +38,27 @@ def main():
     t1 = time.perf_counter()
     S.generate_batch(args.split, range(1000, 1000 + args.batch), cfg)
     batch_serial = time.perf_counter() - t1
-    batch_pool = None
+    batch_pool = stream_pool = None
     if args.workers > 0:
         t2 = time.perf_counter()
         S.generate_batch(
             args.split, range(2000, 2000 + args.batch), cfg, num_workers=args.workers
         )
         batch_pool = time.perf_counter() - t2
+        # persistent pool (training stream): steady-state time per batch
+        it = S.iterate_batches(
+            args.split,
+            args.batch,
+            start=3000,
+            config=cfg,
+            num_workers=args.workers,
+            num_batches=3,
+        )
+        next(it)
+        t3 = time.perf_counter()
+        for _ in it:
+            pass
+        stream_pool = (time.perf_counter() - t3) / 2
     print(
         json.dumps(
             dict(
@@ -59,6 +75,9 @@ def main():
                 batch=args.batch,
                 batch_serial_s=round(batch_serial, 2),
                 batch_pool_s=None if batch_pool is None else round(batch_pool, 2),
+                stream_pool_s_per_batch=None
+                if stream_pool is None
+                else round(stream_pool, 2),
                 pool_workers=args.workers,
                 cpus=os.cpu_count(),
                 load_avg_1m=round(os.getloadavg()[0], 2),

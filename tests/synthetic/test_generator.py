@@ -257,3 +257,14 @@ def test_config_rejects_bad_values():
         S.SyntheticConfig(max_num_objects=0)
     with pytest.raises(ValueError):
         S.SyntheticConfig(layouts=(("nope", 1.0),))
+
+
+def test_iterate_batches_serial_matches_generate_batch():
+    ((state, infos),) = list(
+        S.iterate_batches("synthetic-val", 2, start=4, num_batches=1)
+    )
+    assert state.shape == (2,) and [i.index for i in infos] == [4, 5]
+    ref, _ = _flat("synthetic-val", 5)
+    np.testing.assert_array_equal(
+        np.asarray(state.log_trajectory.y[1]), ref["log"]["y"]
+    )

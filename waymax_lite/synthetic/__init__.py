@@ -20,6 +20,7 @@ from waymax_lite.synthetic.scenario import (
     state_from_flat,
 )
 from waymax_lite.synthetic.splits import SPLITS, get_split, scenario_id
+from waymax_lite.synthetic.stream import iterate_batches
 
 __all__ = [
     "LAYOUTS",
@@ -33,6 +34,7 @@ __all__ = [
     "generate_flat",
     "generate_scenario",
     "get_split",
+    "iterate_batches",
     "scenario_id",
     "stack_flat",
     "state_from_flat",
