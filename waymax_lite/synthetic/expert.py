@@ -108,7 +108,15 @@ def lane_change_intent(net, lane_id, rng):
 
 
 def build_paths(
-    net, start_lanes, start_xy, log_xy, log_valid, num_paths, num_points, spacing=1.0
+    net,
+    start_lanes,
+    start_xy,
+    log_xy,
+    log_valid,
+    num_paths,
+    num_points,
+    spacing=1.0,
+    route_lanes=None,
 ):
     """`sdc_paths`-style candidate routes from the SDC's lanes at the log start.
 
@@ -118,6 +126,10 @@ def build_paths(
       start_xy: `(2,)` SDC position at t=0.
       log_xy: `(T, 2)` SDC log; log_valid `(T,)`.
       num_paths, num_points: capacity P, Q.
+      spacing: sample spacing [m].
+      route_lanes: the lanes the expert SDC drives (planned route incl. lane
+        changes); a path is on-route when all its lanes are on that route. The
+        path closest to the logged future is on-route in any case.
 
     Returns:
       dict of numpy arrays x, y, z, ids, valid, arc_length `(P, Q)`, on_route `(P, 1)`.
@@ -166,6 +178,13 @@ def build_paths(
         d = np.min(np.linalg.norm(fut[:, None] - xy[None], axis=-1), axis=1)
         scores.append((float(np.mean(d)), float(np.max(d))))
     best = int(np.argmin([s[0] for s in scores]))
+    if route_lanes is not None:
+        on_route = [set(np.unique(c[1]).tolist()) <= set(route_lanes) for c in cands]
+    else:
+        on_route = [s[1] < 1.5 for s in scores]
+    if any(on_route):
+        best = int(np.argmax(on_route))
+    on_route[best] = True
     order = [best] + [i for i in range(len(cands)) if i != best]
     order = order[:P]
     # Shuffle deterministically so the on-route path is not always first.
@@ -182,5 +201,5 @@ def build_paths(
         out["ids"][slot, :n] = pid
         out["valid"][slot, :n] = True
         out["arc_length"][slot, :n] = arc
-        out["on_route"][slot, 0] = ci == best or scores[ci][1] < 1.5
+        out["on_route"][slot, 0] = on_route[ci]
     return out

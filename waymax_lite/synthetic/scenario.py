@@ -775,6 +775,7 @@ def _assemble(
             valid[sdc],
             P,
             Q,
+            route_lanes=list(sim.route[sdc].lanes) + list(sdc_lanes),
         )
     else:
         paths = expert.build_paths(
