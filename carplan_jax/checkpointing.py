@@ -189,6 +189,7 @@ def restore(
       CheckpointError: when the saved state does not fit `abstract_state`
         (different model sizes or optimizer structure) or cannot be read.
     """
+    _precheck(manager, step, abstract_state)
     try:
         out = manager.restore(
             step,
@@ -205,6 +206,56 @@ def restore(
         ) from e
     _check_shapes(out["state"], abstract_state, step)
     return out["state"], dict(out["config"]), dict(out["data"])
+
+
+def _path_str(path: tuple) -> str:
+    parts = []
+    for p in path:
+        for attr in ("key", "name", "idx"):
+            if hasattr(p, attr):
+                parts.append(str(getattr(p, attr)))
+                break
+    return "/".join(parts)
+
+
+def _precheck(manager: ocp.CheckpointManager, step: int, abstract_state: Any) -> None:
+    """Compares saved array shapes with the target before orbax reads anything."""
+    try:
+        meta = manager.item_metadata(step)["state"]
+        tree = getattr(meta, "tree", meta)
+    except Exception:  # noqa: BLE001 (no metadata: let restore decide)
+        return
+    saved = {
+        _path_str(kp): tuple(leaf.shape)
+        for kp, leaf in jax.tree_util.tree_leaves_with_path(
+            tree, is_leaf=lambda x: hasattr(x, "shape")
+        )
+        if hasattr(leaf, "shape")
+    }
+    if not saved:  # metadata not readable here (e.g. read-only manager)
+        return
+    want = {
+        _path_str(kp): tuple(leaf.shape)
+        for kp, leaf in jax.tree_util.tree_leaves_with_path(abstract_state)
+    }
+    problems = [
+        f"  {k}: checkpoint {saved[k]}, current config {want[k]}"
+        for k in sorted(set(saved) & set(want))
+        if saved[k] != want[k]
+    ]
+    problems += [
+        f"  {k}: only in the checkpoint" for k in sorted(set(saved) - set(want))
+    ]
+    problems += [
+        f"  {k}: missing in the checkpoint" for k in sorted(set(want) - set(saved))
+    ]
+    if problems:
+        shown = "\n".join(problems[:12])
+        more = f"\n  ... and {len(problems) - 12} more" if len(problems) > 12 else ""
+        raise CheckpointError(
+            f"checkpoint {step} in {manager.directory} does not match the current "
+            f"model/optimizer:\n{shown}{more}"
+        )
 
 
 def _check_shapes(restored: Any, abstract_state: Any, step: int) -> None:

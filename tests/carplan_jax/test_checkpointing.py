@@ -97,8 +97,19 @@ def test_restore_into_other_sizes_raises(tmp_path):
         checkpointing.save(mngr, 1, state, {}, {"step": 1})
         checkpointing.wait(mngr)
         abstract = train_state.abstract(_init(width=6), tx, seed=1)
-        with pytest.raises(checkpointing.CheckpointError, match="checkpoint 1"):
+        with pytest.raises(
+            checkpointing.CheckpointError,
+            match=r"params/policy/dense/kernel: checkpoint \(3, 4\), current config "
+            r"\(3, 6\)",
+        ):
             checkpointing.restore(mngr, 1, abstract)
+        # A different tree structure is named too.
+        tx2, _ = optim.make_optimizer(optim.OptimConfig(grad_clip=0.0), 100)
+        other = train_state.abstract(_init(), tx2, seed=1)
+        with pytest.raises(
+            checkpointing.CheckpointError, match="only in the checkpoint"
+        ):
+            checkpointing.restore(mngr, 1, other)
 
 
 def test_restore_config_only(tmp_path):
