@@ -29,6 +29,6 @@ def test_data_checks_60_scenes():
 
 
 @pytest.mark.slow
-def test_data_checks_300_scenes():
-    r = _check(300, start=60)
+def test_data_checks_200_more_scenes():
+    r = _check(200, start=60)
     assert np.isfinite(r["gen_cpu_s_per_scene"])

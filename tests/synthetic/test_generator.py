@@ -268,3 +268,15 @@ def test_iterate_batches_serial_matches_generate_batch():
     np.testing.assert_array_equal(
         np.asarray(state.log_trajectory.y[1]), ref["log"]["y"]
     )
+
+
+def test_observation_noise_only_on_other_objects():
+    clean, _ = _flat("synthetic-val", 1)
+    cfg = S.SyntheticConfig(observation_noise=0.05)
+    noisy, _ = S.generate_flat("synthetic-val", 1, cfg)
+    sdc = np.argmax(clean["meta"]["is_sdc"])
+    np.testing.assert_array_equal(noisy["log"]["x"][sdc], clean["log"]["x"][sdc])
+    v = clean["log"]["valid"]
+    diff = np.abs(noisy["log"]["x"] - clean["log"]["x"])[v]
+    assert 0.0 < diff.max() < 0.5
+    S.state_from_flat(noisy).validate()
