@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 
+import jax
 import numpy as np
 import pytest
 
@@ -136,3 +137,65 @@ def test_expand_paths(tmp_path):
     assert [p.rsplit("/", 1)[-1] for p in paths] == ["a.npz", "b.npz"]
     with pytest.raises(data.DataError, match="no readable data files"):
         data.expand_paths(str(tmp_path / "missing-*.tfrecord"))
+
+
+def test_generate_states_refuses_the_benchmark_split():
+    with pytest.raises(data.DataError, match="benchmark split"):
+        data.generate_states([0], split=data.BENCHMARK_SPLIT)
+
+
+def test_shard_source_builds_cached_samples_and_holds_out_eval(tmp_path):
+    from carplan_jax import config as _config
+    from carplan_jax import train, types
+    from waymax_lite import io
+
+    fc = _config.load_config("tiny").features
+    states = data.generate_states([data.HOLDOUT_SIZE + i for i in range(3)])
+    assert len(states) == 3
+    io.write_shard(tmp_path / "a.npz", states[:2])
+    io.write_shard(tmp_path / "b.npz", states[2:])
+    tc = train.TrainConfig(
+        data_source="shards",
+        data_path=str(tmp_path / "*.npz"),
+        batch_size=2,
+        eval_size=1,
+        eval_batch_size=1,
+    )
+    cache = tmp_path / "cache"
+    rd = data.make_run_data(
+        tc, fc, cache_dir=str(cache), process_index=0, process_count=1
+    )
+    assert rd.num_train == 2  # the first scene is the held-out set
+    it = rd.train_batches(0)
+    b0, b1 = next(it), next(it)
+    assert isinstance(b0, types.Batch)
+    assert b0.features.agent_pos.shape == (2, fc.num_agents, fc.num_history, 2)
+    assert b0.targets.av_future.shape == (2, fc.num_future, 5)
+    assert b0.features.ref_valid.any()
+    # Resuming at step 1 yields exactly the batch of step 1.
+    again = next(rd.train_batches(1))
+    for x, y in zip(jax.tree.leaves(b1), jax.tree.leaves(again), strict=True):
+        np.testing.assert_array_equal(x, y)
+    ((ev, valid),) = rd.eval_batches()
+    assert valid.tolist() == [True]
+    assert not np.array_equal(ev.features.agent_pos[0], b0.features.agent_pos[0])
+    assert not np.array_equal(ev.features.agent_pos[0], b0.features.agent_pos[1])
+    # A second build reads the cached tables and gives identical samples.
+    assert len(list(cache.glob("*.npz"))) == 2
+    rd2 = data.make_run_data(
+        tc, fc, cache_dir=str(cache), process_index=0, process_count=1
+    )
+    c0 = next(rd2.train_batches(0))
+    for x, y in zip(jax.tree.leaves(b0), jax.tree.leaves(c0), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_unreadable_shard_is_a_data_error(tmp_path):
+    from carplan_jax import config as _config
+    from carplan_jax import train
+
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    tc = train.TrainConfig(data_source="shards", data_path=str(tmp_path / "*.npz"))
+    fc = _config.load_config("tiny").features
+    with pytest.raises(data.DataError, match="bad.npz"):
+        data.make_run_data(tc, fc, cache_dir=None)
