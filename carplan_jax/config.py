@@ -45,6 +45,8 @@ class FeatureConfig:
       ref_back_margin: stored lines start this far behind the AV [m].
       lane_connect_tol: successor if first/last points are this close [m].
       lane_connect_heading: max heading change at a lane connection [rad].
+      lane_bridge_tol: a lane without successor connects to a lane starting
+        ahead within this gap [m].
       lane_start_radius: the AV "is on" lanes within this distance [m].
       lane_start_heading: ... and heading difference [rad].
       include_bike_lanes: bike lanes (type 3) join the lane graph.
@@ -68,6 +70,7 @@ class FeatureConfig:
     ref_back_margin: float = 10.0
     lane_connect_tol: float = 1.0
     lane_connect_heading: float = 1.0
+    lane_bridge_tol: float = 5.0
     lane_start_radius: float = 3.0
     lane_start_heading: float = 1.0
     include_bike_lanes: bool = False

@@ -5,8 +5,9 @@ Built once per scenario with numpy (ARCHITECTURE decision 6):
 2. Otherwise a lane graph is built from lane-centre samples (types 1, 2, and 3 if
    `include_bike_lanes`), grouped into lanes by contiguous equal id; lane j
    succeeds lane i when j's first point lies within `lane_connect_tol` of i's last
-   point and the heading change is below `lane_connect_heading`. Start lanes are
-   those within `lane_start_radius` of the AV at the current step with a heading
+   point and the heading change is below `lane_connect_heading` (a lane without
+   successor may bridge a gap of up to `lane_bridge_tol` to a lane ahead). Start
+   lanes are those within `lane_start_radius` of the AV at the current step with a heading
    difference below `lane_start_heading` (minus lanes that succeed another start
    lane); a depth-first search follows successors until `ref_build_length`
    metres ahead of the AV. Paths shorter than `ref_min_length` are dropped unless
@@ -73,7 +74,9 @@ def _lanes(rg, include_bike: bool) -> list[tuple[int, np.ndarray]]:
     return lanes
 
 
-def _successors(lanes, tol: float, max_turn: float) -> list[list[int]]:
+def _successors(
+    lanes, tol: float, max_turn: float, bridge_tol: float
+) -> list[list[int]]:
     if not lanes:
         return []
     first = np.stack([p[0] for _, p in lanes])
@@ -84,6 +87,14 @@ def _successors(lanes, tol: float, max_turn: float) -> list[list[int]]:
     turn = np.abs(_wrap(h_start[None] - h_end[:, None]))
     conn = (dist < tol) & (turn < max_turn)
     np.fill_diagonal(conn, False)
+    # Dead ends may bridge a gap (WOMD lanes are often cut near crosswalks) to a
+    # lane starting ahead within `bridge_tol` with a compatible heading.
+    end_dir = np.stack([np.cos(h_end), np.sin(h_end)], -1)
+    ahead = np.einsum("ijd,id->ij", first[None] - last[:, None], end_dir) > 0
+    bridge = (dist < bridge_tol) & (turn < max_turn) & ahead
+    np.fill_diagonal(bridge, False)
+    dead = ~conn.any(1)
+    conn[dead] = bridge[dead]
     return [list(np.flatnonzero(row)) for row in conn]
 
 
@@ -93,7 +104,9 @@ def _lane_graph_paths(
     lanes = _lanes(rg, cfg.include_bike_lanes)
     if not lanes:
         return []
-    succ = _successors(lanes, cfg.lane_connect_tol, cfg.lane_connect_heading)
+    succ = _successors(
+        lanes, cfg.lane_connect_tol, cfg.lane_connect_heading, cfg.lane_bridge_tol
+    )
     proj = [_project(p, av_xy) for _, p in lanes]
     starts = []
     for radius in (cfg.lane_start_radius, 2 * cfg.lane_start_radius):

@@ -21,7 +21,10 @@ NEG_LOGIT = -1e9
 
 def raw_to_trajectory(raw):
     """(x, y, cos, sin, vx, vy) `(..., 6)` -> (x, y, yaw, vx, vy) `(..., 5)`."""
-    yaw = jnp.arctan2(raw[..., 3], raw[..., 2])
+    c, s = raw[..., 2], raw[..., 3]
+    # Guard (0, 0): atan2's gradient there is NaN (zeroed invalid queries).
+    zero = (jnp.abs(c) + jnp.abs(s)) < 1e-12
+    yaw = jnp.arctan2(jnp.where(zero, 0.0, s), jnp.where(zero, 1.0, c))
     return jnp.concatenate([raw[..., :2], yaw[..., None], raw[..., 4:6]], -1)
 
 

@@ -77,8 +77,8 @@ class FourierEmbedding(nn.Module):
 class PointsEncoder(nn.Module):
     """PointNet over a set of points with masked max-pooling (LN for BN).
 
-    Per point: Dense(128) -> LN -> ReLU -> Dense(256); pool; concat per-point and
-    pooled -> Dense(256) -> LN -> ReLU -> Dense(D); pool. Padded points are
+    Per point: Dense(128) -> LN -> ReLU -> Dense(256); pool; Dense(256) of the
+    concat [per-point ; pooled] -> LN -> ReLU -> Dense(D); pool. Padded points are
     ignored; an all-padded set gives 0.
     """
 
@@ -91,8 +91,10 @@ class PointsEncoder(nn.Module):
         h = Dense(h1)(x)
         h = Dense(2 * h1)(nn.relu(LayerNorm()(h)))
         pooled = masked_max(h, mask)
-        h = jnp.concatenate([h, jnp.broadcast_to(pooled[..., None, :], h.shape)], -1)
-        h = Dense(2 * h1)(h)
+        # Dense([h ; pooled]) computed as Dense(h) + Dense'(pooled): the same
+        # function, but the pooled half runs once per set instead of per point.
+        h = Dense(2 * h1, name="point_proj")(h)
+        h = h + Dense(2 * h1, use_bias=False, name="pool_proj")(pooled)[..., None, :]
         h = Dense(self.dim)(nn.relu(LayerNorm()(h)))
         return masked_max(h, mask)
 

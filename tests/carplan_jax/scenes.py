@@ -76,7 +76,7 @@ def make_scene(
     xs, ys, vx = np.stack(xs), np.stack(ys), np.stack(vx)
     valid = np.stack(valid)
     if num_objects > 2:
-        valid[-1, :5] = False  # one agent appears late in the history
+        valid[1, :5] = False  # one agent appears late in the history
     c, s = np.cos(yaw), np.sin(yaw)
 
     def rot(x, y):
@@ -146,7 +146,7 @@ def make_scene(
         y=np.full((2, num_t), -1.0, np.float32),
         z=np.full((2, num_t), -1.0, np.float32),
         state=np.stack([np.full(num_t, 4), np.full(num_t, 6)]).astype(np.int32),
-        lane_ids=np.stack([np.full(num_t, 103), np.full(num_t, 113)]).astype(np.int32),
+        lane_ids=np.stack([np.full(num_t, 102), np.full(num_t, 112)]).astype(np.int32),
         valid=np.ones((2, num_t), bool),
     )
     del rng
