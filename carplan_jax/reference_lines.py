@@ -7,9 +7,9 @@ Built once per scenario with numpy (ARCHITECTURE decision 6):
    succeeds lane i when j's first point lies within `lane_connect_tol` of i's last
    point and the heading change is below `lane_connect_heading` (a lane without
    successor may bridge a gap of up to `lane_bridge_tol` to a lane ahead). Start
-   lanes are those within `lane_start_radius` of the AV at the current step with a heading
-   difference below `lane_start_heading` (minus lanes that succeed another start
-   lane); a depth-first search follows successors until `ref_build_length`
+   lanes are those within `lane_start_radius` of the AV at the current step with
+   a heading difference below `lane_start_heading` (minus lanes that succeed
+   another start lane); a depth-first search follows successors until `ref_build_length`
    metres ahead of the AV. Paths shorter than `ref_min_length` are dropped unless
    no path is that long.
 3. The candidate the logged AV future follows best (smallest mean distance) is
