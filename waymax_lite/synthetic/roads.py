@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 LANE_DS = 0.5  # [m] spacing of the dense lane polylines used by the simulator
 
@@ -258,6 +259,7 @@ def _find_conflicts(net: RoadNetwork, thresh: float = 2.9) -> dict:
     """
     jl = [ln for ln in net.lanes if ln.junction]
     out = {ln.id: [] for ln in jl}
+    trees = {ln.id: cKDTree(ln.xy[::2]) for ln in jl}
     for a_i, a in enumerate(jl):
         pa = a.xy[::2]
         for b in jl[a_i + 1 :]:
@@ -270,11 +272,12 @@ def _find_conflicts(net: RoadNetwork, thresh: float = 2.9) -> dict:
                 pb.min(0) - thresh > pa.max(0)
             ).any():
                 continue
-            d = np.linalg.norm(pa[:, None] - pb[None], axis=-1)
-            close = d < thresh
-            if not close.any():
+            dmin, _ = trees[b.id].query(pa, distance_upper_bound=thresh)
+            hit = dmin < thresh
+            if not hit.any():
                 continue
-            ia, ib = np.unravel_index(np.argmax(close), close.shape)
+            ia = int(np.argmax(hit))
+            ib = int(np.argmax(np.linalg.norm(pb - pa[ia], axis=-1) < thresh))
             sa, sb = a.s[::2][ia], b.s[::2][ib]
             # for merges use the point where they become close on both.
             out[a.id].append((b.id, float(sa), float(sb)))
@@ -776,6 +779,7 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
         b.edge(np.stack([r_in * np.cos(t), r_in * np.sin(t)], -1))
     # Connector lanes.
     conns = []
+    kerb_tree = None
     if layout != "roundabout":
         for i in range(n):
             ins = arms[i]["bwd"]  # innermost (leftmost when driving inward) first
@@ -824,11 +828,11 @@ def _junction_layout(rng, layout: str) -> RoadNetwork:
                         )
                         if xy is None:
                             continue
-                        kerb = np.concatenate([e for e, _ in b.net.edges])
-                        if (
-                            np.linalg.norm(xy[:, None] - kerb[None], axis=-1).min()
-                            < 2.6
-                        ):
+                        if kerb_tree is None:
+                            kerb_tree = cKDTree(
+                                np.concatenate([e for e, _ in b.net.edges])
+                            )
+                        if kerb_tree.query(xy)[0].min() < 2.6:
                             continue
                     elif mv in ("left", "right"):
                         margin = (
