@@ -318,6 +318,36 @@ class Sim:
         yaw = h + (np.arctan2(dd, v) if v > 0.5 else 0.0)
         return (p[0], p[1], yaw, vel[0], vel[1])
 
+    def _poses(self, idx):
+        """Vectorised `_route_pose` for movers `idx` (writes `self.pose`)."""
+        if not idx:
+            return
+        ix = np.asarray(idx, int)
+        s = np.array([self.s[i] for i in idx])
+        f = np.minimum(s / DS, self.R_len[ix] - 1.001)
+        k = f.astype(int)
+        w = f - k
+        xy = self.R_xy[ix, k] * (1 - w)[:, None] + self.R_xy[ix, k + 1] * w[:, None]
+        h = np.where(w < 0.5, self.R_h[ix, k], self.R_h[ix, k + 1])
+        d = np.array([self.d[i] for i in idx])
+        dd = np.zeros(len(idx))
+        for n, i in enumerate(idx):
+            if self.lc[i] is not None:
+                te, dur, d0 = self.lc[i]
+                x = min(te / dur, 1.0)
+                d[n] = d0 * (1 - (10 * x**3 - 15 * x**4 + 6 * x**5))
+                dd[n] = -d0 * (30 * x**2 - 60 * x**3 + 30 * x**4) / dur
+                self.d[i] = d[n]
+        c, sn = np.cos(h), np.sin(h)
+        px = xy[:, 0] - d * sn
+        py = xy[:, 1] + d * c
+        v = np.array([self.v[i] for i in idx])
+        vx = v * c - dd * sn
+        vy = v * sn + dd * c
+        yaw = h + np.where(v > 0.5, np.arctan2(dd, np.maximum(v, 1e-9)), 0.0)
+        for n, i in enumerate(idx):
+            self.pose[i] = (px[n], py[n], yaw[n], vx[n], vy[n])
+
     def _ped_pose(self, i, v):
         path, h, cum, _, _ = self.ped_path[i]
         s = self.s[i]
@@ -391,6 +421,7 @@ class Sim:
                 self._mobil(i, acc, gap_lead, v_lead)
         for i in movers:
             self._integrate(i, acc[i])
+        self._poses([i for i in movers if self.active[i]])
         self.t += DT
 
     def _leaders(self, mv, obst, pose, size, W, gap_lead, v_lead):
@@ -600,7 +631,6 @@ class Sim:
                 return
             self.s[i] = min(self.s[i], r.length - self.size[i][0] / 2 - 0.3)
             self.v[i] = 0.0
-        self.pose[i] = self._route_pose(i)
 
     # -- lane changes ---------------------------------------------------------
 
