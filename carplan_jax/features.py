@@ -106,6 +106,7 @@ def prepare_map_polylines(
     Returns:
       `MapPolylines` with `S = max_map_pieces` slots.
     """
+    state = jax.tree.map(jnp.asarray, state)  # numpy states (host readers) too
     rg = state.roadgraph_points
     num_p = config.points_per_polyline
     cls = _map_class(rg.types)
@@ -304,6 +305,8 @@ def build_features(
     Returns:
       `types.Features` in the AV frame at `t`.
     """
+    state = jax.tree.map(jnp.asarray, state)  # numpy states (host readers) too
+    reference_lines = jax.tree.map(jnp.asarray, reference_lines)
     t = state.timestep if t is None else jnp.asarray(t, jnp.int32)
     if map_polylines is None:
         map_polylines = prepare_map_polylines(state, config)
@@ -430,6 +433,7 @@ def build_targets(
     Returns:
       `types.Targets` in the AV frame at `t`.
     """
+    state = jax.tree.map(jnp.asarray, state)
     t = state.timestep if t is None else jnp.asarray(t, jnp.int32)
     if features is None:
         features = build_features(
