@@ -114,9 +114,9 @@ def save(
     """
     if step in manager.all_steps():
         return False
-    clean_metrics = None
-    if metrics:
-        clean_metrics = {k: float(v) for k, v in metrics.items()}
+    # An empty dict (not None) for steps without validation: ranked last by the
+    # best-N policy, and orbax does not warn about a missing tracked metric.
+    clean_metrics = {k: float(v) for k, v in (metrics or {}).items()}
     return manager.save(
         step,
         args=ocp.args.Composite(
