@@ -1,0 +1,266 @@
+"""The `carplan` command: train, eval, demo.
+
+carplan train --config cpu --workdir runs/cpu [--set k=v] [--steps N]
+carplan eval --checkpoint runs/cpu --data synthetic-val [--num N]
+             [--agents idm|log|both] [--replan-every 1] [--out runs/cpu/eval]
+carplan demo [--out runs/demo]          # the README's main job, no download
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+
+import jax
+import numpy as np
+
+from waymax_lite import datatypes, evaluation
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "carplan_cpu"
+
+
+def _scenarios(data: str, num: int | None) -> list[datatypes.SimulatorState]:
+    from waymax_lite import cli as wl_cli
+
+    return list(wl_cli.iter_scenarios(data, num))
+
+
+def _modes(agents: str) -> list[str]:
+    return ["idm", "log"] if agents == "both" else [agents]
+
+
+def _label(name: str, mode: str) -> str:
+    return f"{name} ({'reactive' if mode == 'idm' else 'non-reactive'})"
+
+
+def render_episode_gif(
+    params, config, state, path: pathlib.Path, agents="idm", replan_every=1, title=""
+) -> pathlib.Path:
+    """Rolls out one scenario with CarPLAN and writes a GIF with its plans.
+
+    Each frame draws the plan being tracked at that step and the experts the
+    router chose for the selected query in every MoE layer.
+    """
+    from carplan_jax import evaluate
+    from waymax_lite import rollout, viz
+
+    actor = evaluate.carplan_actor(config, replan_every)
+    cfg = rollout.RolloutConfig(agents=agents, record_actor_state=True)
+    inputs = evaluate.scenario_inputs(state, config)
+    out = jax.jit(lambda s, p: rollout.rollout(s, actor, cfg, p))(
+        state, (params, inputs)
+    )
+    out = jax.tree.map(np.asarray, out)
+    plans = out.actor_states.plan.xy  # (S, H, 2)
+    experts = out.actor_states.extra["experts"]  # (S, L, E)
+    m = out.metrics
+
+    def text(t: int) -> str:
+        i = t - datatypes.CURRENT_INDEX
+        if i < 0 or i >= len(plans):
+            return title
+        layers = " ".join(
+            f"L{j + 1}:{','.join(map(str, np.flatnonzero(experts[i, j])))}"
+            for j in range(experts.shape[1])
+        )
+        flags = ("COLLISION " if m.overlap[i] else "") + (
+            "OFFROAD " if m.offroad[i] else ""
+        )
+        return f"{title} {flags}progress {m.progress[i]:.2f}\nexperts {layers}"
+
+    frames = viz.render_rollout(
+        out.final_state, t_start=datatypes.CURRENT_INDEX, plans=plans, texts=text
+    )
+    return viz.save_gif(frames, path)
+
+
+def _pick_gif_scenes(
+    episodes: dict, num_bad: int, num_good: int
+) -> list[tuple[int, str]]:
+    """Worst scenes (collision, offroad, least progress) then a few good ones."""
+    n = len(episodes["CR"])
+    order = np.lexsort(
+        (
+            np.asarray(episodes["PR"]),
+            -np.asarray(episodes["OR"]),
+            -np.asarray(episodes["CR"]),
+        )
+    )
+    picks = []
+    for i in order[:num_bad]:
+        why = (
+            "collision"
+            if episodes["CR"][i]
+            else "offroad"
+            if episodes["OR"][i]
+            else "low-progress"
+        )
+        picks.append((int(i), why))
+    good = [i for i in range(n) if episodes["AR[95:75]"][i] >= 1.0]
+    for i in good[:num_good]:
+        if all(i != p for p, _ in picks):
+            picks.append((int(i), "good"))
+    return picks
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from carplan_jax import evaluate
+
+    params, config = evaluate.load_checkpoint(args.checkpoint)
+    scenarios = _scenarios(args.data, args.num)
+    if not scenarios:
+        print(f"error: no scenarios in {args.data}", file=sys.stderr)
+        return 1
+    out_dir = pathlib.Path(args.out or pathlib.Path(args.checkpoint) / "eval")
+    baselines = [b for b in args.baselines.split(",") if b]
+    rows, records = {}, []
+    for mode in _modes(args.agents):
+        for name in baselines:
+            res = evaluate.evaluate_baseline(
+                name,
+                scenarios,
+                config=config,
+                agents=mode,
+                batch_size=args.batch_size,
+                progress=not args.quiet,
+                total=len(scenarios),
+            )
+            rows[_label(name, mode)] = res.summary
+            records.append(evaluate.result_record(name, mode, res))
+        res = evaluate.evaluate_carplan(
+            params,
+            config,
+            scenarios,
+            agents=mode,
+            replan_every=args.replan_every,
+            batch_size=args.batch_size,
+            progress=not args.quiet,
+            total=len(scenarios),
+            description=f"carplan/{mode}",
+        )
+        rows[_label("CarPLAN", mode)] = res.summary
+        records.append(evaluate.result_record("CarPLAN", mode, res))
+        carplan_result = res
+    table = evaluation.results_table(rows)
+    print(table)
+    evaluate.write_results(records, table, out_dir)
+    gifs = []
+    if args.gifs > 0:
+        for i, why in _pick_gif_scenes(
+            carplan_result.episodes, args.gifs, max(1, args.gifs // 2)
+        ):
+            sid = carplan_result.scenario_ids[i]
+            path = out_dir / f"{why}_{sid}.gif"
+            render_episode_gif(
+                params,
+                config,
+                scenarios[i],
+                path,
+                agents=_modes(args.agents)[-1],
+                replan_every=args.replan_every,
+                title=f"{sid} {why}",
+            )
+            gifs.append(str(path))
+    print(
+        f"wrote {out_dir / 'results.json'}, {out_dir / 'results.md'}"
+        + (f" and {len(gifs)} GIFs" if gifs else "")
+    )
+    return 0
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """Train briefly (or use the shipped checkpoint), evaluate, print, write a GIF."""
+    from carplan_jax import train
+
+    out = pathlib.Path(args.out)
+    start = time.perf_counter()
+    if args.train_steps == 0 and SHIPPED_CHECKPOINT.exists():
+        checkpoint = SHIPPED_CHECKPOINT
+        print(f"using the shipped checkpoint {checkpoint} (see its COMMAND file)")
+    else:
+        steps = args.train_steps or 150
+        workdir = out / "train"
+        print(f"training the {args.config} config for {steps} steps in {workdir}")
+        rc = train.main(
+            ["--config", args.config, "--workdir", str(workdir), "--steps", str(steps)]
+            + sum((["--set", s] for s in args.set), [])
+        )
+        if rc != 0:
+            return rc
+        checkpoint = workdir
+    eval_args = argparse.Namespace(
+        checkpoint=str(checkpoint),
+        data="synthetic-val",
+        num=args.num,
+        agents="idm",
+        replan_every=1,
+        baselines="log,constant_velocity,stationary,idm_route",
+        batch_size=args.batch_size,
+        out=str(out / "eval"),
+        gifs=1,
+        quiet=args.quiet,
+    )
+    rc = run_eval(eval_args)
+    print(f"demo finished in {time.perf_counter() - start:.0f} s")
+    return rc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="carplan", description="CarPLAN in JAX")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser(
+        "train", help="train CarPLAN (see `carplan train -h`)", add_help=False
+    )
+    ev = sub.add_parser("eval", help="closed-loop evaluation next to baselines")
+    ev.add_argument(
+        "--checkpoint", required=True, help="runs/<name> or a policy export"
+    )
+    ev.add_argument(
+        "--data", default="synthetic-val", help="synthetic split or WOMD glob"
+    )
+    ev.add_argument("--num", type=int, default=None)
+    ev.add_argument("--agents", choices=["idm", "log", "both"], default="idm")
+    ev.add_argument("--replan-every", type=int, default=1)
+    ev.add_argument("--baselines", default="log,constant_velocity,stationary,idm_route")
+    ev.add_argument("--batch-size", type=int, default=16)
+    ev.add_argument("--gifs", type=int, default=4, help="worst scenes rendered as GIFs")
+    ev.add_argument("--out", default=None)
+    ev.add_argument("--quiet", action="store_true")
+    demo = sub.add_parser("demo", help="train briefly, evaluate, write a GIF")
+    demo.add_argument("--out", default="runs/demo")
+    demo.add_argument("--config", default="cpu")
+    demo.add_argument(
+        "--train-steps",
+        type=int,
+        default=0,
+        help="0 = use the shipped checkpoint when present",
+    )
+    demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    demo.add_argument("--num", type=int, default=32, help="synthetic-val scenes")
+    demo.add_argument("--batch-size", type=int, default=16)
+    demo.add_argument("--quiet", action="store_true")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the `carplan` command."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "train":
+        from carplan_jax import train
+
+        return train.main(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "eval":
+            return run_eval(args)
+        return run_demo(args)
+    except (ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""CarPLAN inside the closed loop: actor under jit/vmap/scan, batched == single,
+the `carplan eval` and `demo` commands on tiny settings."""
+
+import json
+
+import chex
+import jax
+import numpy as np
+import pytest
+
+from carplan_jax import checkpointing, cli, evaluate, policy
+from carplan_jax import config as _config
+from waymax_lite import datatypes, rollout, synthetic
+
+SYN = synthetic.SyntheticConfig()
+
+
+@pytest.fixture(scope="module")
+def syn_scenes():
+    return [synthetic.generate_scenario("synthetic-val", k, SYN)[0] for k in range(2)]
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = _config.load_config("tiny")
+    return cfg, policy.init(jax.random.key(0), cfg)
+
+
+def test_actor_in_scan_batched_equals_single(syn_scenes, tiny):
+    cfg, params = tiny
+    actor = evaluate.carplan_actor(cfg, replan_every=1)
+    rcfg = rollout.RolloutConfig(agents="idm", record_actor_state=True)
+    inputs = [evaluate.scenario_inputs(s, cfg) for s in syn_scenes]
+    batched_inputs = jax.tree.map(lambda *x: np.stack(x), *inputs)
+    fn = rollout.make_batched_rollout(actor, rcfg, params_in_axes=(None, 0))
+    keys = jax.random.split(jax.random.key(1), 2)
+    out = fn((params, batched_inputs), datatypes.stack_states(syn_scenes), keys)
+    assert out.metrics.progress.shape == (2, 80)
+    assert np.isfinite(np.asarray(out.actor_states.plan.xy)).all()
+    assert out.actor_states.extra["experts"].shape[:2] == (2, 80)
+    # Exactly top-k experts are recorded per MoE layer for the chosen query.
+    k = cfg.model.num_routed_active
+    np.testing.assert_array_equal(out.actor_states.extra["experts"].sum(-1), k)
+    single = jax.jit(lambda s, p, r: rollout.rollout(s, actor, rcfg, p, r))(
+        syn_scenes[1], (params, inputs[1]), keys[1]
+    )
+    chex.assert_trees_all_close(
+        jax.tree.map(lambda x: x[1], out.metrics), single.metrics, atol=1e-4
+    )
+
+
+def test_eval_command_writes_results_and_gif(tmp_path, tiny, capsys):
+    cfg, params = tiny
+    export = checkpointing.export_policy(
+        params, tmp_path / "policy", _config.to_dict(cfg)
+    )
+    out = tmp_path / "eval"
+    rc = cli.main(
+        [
+            "eval",
+            "--checkpoint",
+            str(export),
+            "--data",
+            "synthetic-val",
+            "--num",
+            "2",
+            "--baselines",
+            "stationary",
+            "--batch-size",
+            "2",
+            "--gifs",
+            "1",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "| CarPLAN (reactive) |" in text and "| stationary (reactive) |" in text
+    records = json.loads((out / "results.json").read_text())
+    assert [r["name"] for r in records] == ["stationary", "CarPLAN"]
+    assert len(records[1]["per_scenario"]["scenario_id"]) == 2
+    assert list(out.glob("*.gif"))
+
+
+def test_load_checkpoint_errors(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        evaluate.load_checkpoint(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(checkpointing.CheckpointError):
+        evaluate.load_checkpoint(tmp_path / "empty")
