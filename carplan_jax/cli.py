@@ -184,9 +184,11 @@ def run_demo(args: argparse.Namespace) -> int:
         steps = args.train_steps or 150
         workdir = out / "train"
         print(f"training the {args.config} config for {steps} steps in {workdir}")
+        # A small scene pool keeps a fresh machine's demo to a few minutes.
+        quick = ["train.synthetic_pool=128", "train.eval_size=16", "train.eval_every=0"]
         rc = train.main(
             ["--config", args.config, "--workdir", str(workdir), "--steps", str(steps)]
-            + sum((["--set", s] for s in args.set), [])
+            + sum((["--set", s] for s in quick + list(args.set)), [])
         )
         if rc != 0:
             return rc

@@ -1,0 +1,113 @@
+"""Closed-loop CarPLAN benchmark: the policy inside the 80-step scan, JSON out.
+
+Scenes: `synthetic-val` (default capacities: 32 objects, 4,000 roadgraph points),
+IDM sim agents, CarPLAN replanning every step (features -> plan -> select ->
+controller -> bicycle), SDC metrics on. Reports compile time, scenario-steps/s and
+plans/s (one plan per scenario-step) as the median of timed runs after a warm-up,
+XLA's memory estimate and the process peak RSS, for each config and batch size.
+
+  python bench/bench_closed_loop.py --configs cpu paper --batch 1 8 32
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import resource
+import statistics
+import sys
+import time
+
+import jax
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from carplan_jax import config as _config  # noqa: E402
+from carplan_jax import evaluate, policy  # noqa: E402
+from waymax_lite import rollout, synthetic  # noqa: E402
+
+
+def bench(cfg_name, batch, scenes, inputs, repeats, agents):
+    cfg = _config.load_config(cfg_name)
+    params = policy.init(jax.random.key(0), cfg)
+    actor = evaluate.carplan_actor(cfg, replan_every=1)
+    rcfg = rollout.RolloutConfig(agents=agents)
+    fn = rollout.make_batched_rollout(actor, rcfg, params_in_axes=(None, 0))
+    pick = [i % len(scenes) for i in range(batch)]
+    states = jax.tree.map(lambda *x: np.stack(x), *[scenes[i] for i in pick])
+    per = jax.tree.map(lambda *x: np.stack(x), *[inputs[cfg_name][i] for i in pick])
+    keys = jax.random.split(jax.random.key(0), batch)
+    start = time.perf_counter()
+    compiled = fn.lower((params, per), states, keys).compile()
+    compile_s = time.perf_counter() - start
+    mem = compiled.memory_analysis()
+    jax.block_until_ready(compiled((params, per), states, keys))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled((params, per), states, keys))
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    steps = batch * rcfg.num_steps
+    return {
+        "config": cfg_name,
+        "batch": batch,
+        "agents": agents,
+        "compile_s": round(compile_s, 2),
+        "rollout_s_median": round(med, 3),
+        "scenario_steps_per_s": round(steps / med, 1),
+        "plans_per_s": round(steps / med, 1),
+        "xla_temp_mb": round(getattr(mem, "temp_size_in_bytes", 0) / 2**20, 1),
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--configs", nargs="+", default=["cpu", "paper"])
+    p.add_argument("--batch", type=int, nargs="+", default=[1, 8, 32])
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--agents", default="idm", choices=["idm", "log"])
+    p.add_argument("--num-scenes", type=int, default=8)
+    args = p.parse_args(argv)
+    syn = synthetic.SyntheticConfig()
+    scenes = [
+        synthetic.generate_scenario("synthetic-val", k, syn)[0]
+        for k in range(args.num_scenes)
+    ]
+    inputs = {
+        name: [evaluate.scenario_inputs(s, _config.load_config(name)) for s in scenes]
+        for name in args.configs
+    }
+    results = []
+    for name in args.configs:
+        for b in args.batch:
+            r = bench(name, b, scenes, inputs, args.repeats, args.agents)
+            print(json.dumps(r), file=sys.stderr)
+            results.append(r)
+    print(
+        json.dumps(
+            {
+                "benchmark": "CarPLAN closed loop in the jitted waymax_lite rollout",
+                "machine": {
+                    "cpu_count": os.cpu_count(),
+                    "platform": platform.platform(),
+                    "backend": jax.default_backend(),
+                },
+                "versions": {"jax": jax.__version__},
+                "peak_rss_mb": round(
+                    resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1
+                ),
+                "results": results,
+            },
+            indent=2,
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
