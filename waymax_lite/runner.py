@@ -75,6 +75,24 @@ def batches(
         yield jax.tree.map(lambda *xs: np.stack(xs), *host), num_real
 
 
+def batch_sharding(batch_size: int) -> jax.sharding.NamedSharding | None:
+    """Shards the scenario axis over all devices, or None on one device.
+
+    With several devices (GPUs, or CPU devices from
+    `--xla_force_host_platform_device_count`) the batch is placed with a
+    `NamedSharding` over a 1-D mesh and `jit(vmap(rollout))` runs data-parallel;
+    scenarios are independent, so results equal the single-device ones.
+    """
+    n = jax.device_count()
+    if n == 1:
+        return None
+    if batch_size % n:
+        raise ValueError(f"batch_size {batch_size} is not a multiple of {n} devices")
+    # Auto axes: XLA propagates the sharding through the vmapped rollout.
+    mesh = jax.make_mesh((n,), ("scenarios",), axis_types=(jax.sharding.AxisType.Auto,))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("scenarios"))
+
+
 def _intention(state: datatypes.SimulatorState) -> int:
     log = jax.tree.map(np.asarray, state.log_trajectory)
     sdc = int(np.argmax(np.asarray(state.object_metadata.is_sdc)))
@@ -119,6 +137,7 @@ def evaluate_policy(
 
     in_axes = None if scenario_params_fn is None else (None, 0)
     fn = rollout.make_batched_rollout(sdc_actor, config, params_in_axes=in_axes)
+    sharding = batch_sharding(batch_size)
     base = jax.random.key(seed)
     per_step: dict[str, list[np.ndarray]] = {}
     intentions, ids = [], []
@@ -139,6 +158,10 @@ def evaluate_policy(
                 lambda *xs: np.stack([np.asarray(x) for x in xs]), *per
             )
             call_params = (params, stacked)
+        if sharding is not None:
+            batch, keys = jax.device_put((batch, keys), sharding)
+            if scenario_params_fn is not None:
+                call_params = (params, jax.device_put(call_params[1], sharding))
         out = fn(call_params, batch, keys)
         m = jax.tree.map(lambda x, n=num_real: np.asarray(x)[:n], out.metrics)
         for name in ("overlap", "offroad", "progress", "valid", "route_progress"):
