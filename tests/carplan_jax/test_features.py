@@ -117,10 +117,8 @@ def test_lane_graph_follows_successors(tiny_cfg):
 
 @pytest.mark.womd
 def test_real_womd_scene(womd_example_path, tiny_cfg):
-    io = pytest.importorskip("waymax_lite.io")
-    if not hasattr(io, "load_womd"):
-        pytest.skip("waymax_lite.io.load_womd not available")
     from carplan_jax import config as C
+    from waymax_lite import io
 
     fc = C.load_config("paper").features
     st = next(iter(io.load_womd(str(womd_example_path))))

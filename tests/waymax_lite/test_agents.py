@@ -180,7 +180,8 @@ def test_expert_actor_reproduces_synthetic_log():
 
 
 def test_expert_actor_follows_real_sdc_log(womd_example_path):
-    io = pytest.importorskip("waymax_lite.io")
+    from waymax_lite import io
+
     state = jax.tree.map(jnp.asarray, next(iter(io.load_womd(womd_example_path))))
     state = simulator.reset(state)
     actor = agents.expert_actor(dynamics.InvertibleBicycleModel(), agents.sdc_mask)

@@ -1,7 +1,5 @@
 import json
 
-import pytest
-
 from waymax_lite import cli
 
 
@@ -52,7 +50,6 @@ def test_eval_reports_unreadable_data(tmp_path, capsys):
 
 
 def test_render_png_of_synthetic_scene(tmp_path):
-    pytest.importorskip("waymax_lite.synthetic")
     out = tmp_path / "scene.png"
     assert (
         cli.main(

@@ -293,7 +293,8 @@ def test_batch_dims_and_jit(model, batch):
 
 
 def test_bicycle_round_trip_on_real_log(womd_example_path):
-    io = pytest.importorskip("waymax_lite.io")
+    from waymax_lite import io
+
     state = next(iter(io.load_womd(womd_example_path)))
     log = jax.tree.map(jnp.asarray, state.log_trajectory)
     model = dynamics.InvertibleBicycleModel()

@@ -205,7 +205,8 @@ def test_intention_class_stationary_and_invalid():
 
 
 def test_intention_real_scene(womd_example_path):
-    io = pytest.importorskip("waymax_lite.io")
+    from waymax_lite import io
+
     state = next(iter(io.load_womd(womd_example_path)))
     sdc = int(np.argmax(np.asarray(state.object_metadata.is_sdc)))
     log = state.log_trajectory

@@ -599,9 +599,8 @@ def test_run_metrics_unknown_name():
 
 @pytest.fixture(scope="module")
 def womd_state(womd_example_path):
-    io = pytest.importorskip("waymax_lite.io")
-    if not hasattr(io, "load_womd"):
-        pytest.skip("waymax_lite.io.load_womd not available yet")
+    from waymax_lite import io
+
     state = next(iter(io.load_womd(womd_example_path)))
     return jax.tree.map(jnp.asarray, state)
 

@@ -139,7 +139,8 @@ def test_evaluate_policy_pads_last_batch_and_aggregates():
 
 
 def test_real_scene_log_oracle_is_clean(womd_example_path):
-    io = pytest.importorskip("waymax_lite.io")
+    from waymax_lite import io
+
     state = next(io.load_womd(womd_example_path))
     out = _run(state, "log", agents="log")
     m = out.metrics

@@ -345,9 +345,8 @@ def test_compose_grid():
 
 
 def _load_real(path):
-    io = pytest.importorskip("waymax_lite.io")
-    if not hasattr(io, "load_womd"):
-        pytest.skip("waymax_lite.io.load_womd is not available yet")
+    from waymax_lite import io
+
     loaded = io.load_womd(path)
     if not isinstance(loaded, datatypes.SimulatorState):  # a stream of states
         loaded = next(iter(loaded))
