@@ -90,3 +90,22 @@ def test_load_checkpoint_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(checkpointing.CheckpointError):
         evaluate.load_checkpoint(tmp_path / "empty")
+
+
+def test_demo_on_tiny_checkpoint(tmp_path, tiny, monkeypatch, capsys):
+    """The README's main job end to end on a tiny exported policy and 2 scenes."""
+    cfg, params = tiny
+    export = checkpointing.export_policy(
+        params, tmp_path / "ckpt", _config.to_dict(cfg)
+    )
+    monkeypatch.setattr(cli, "SHIPPED_CHECKPOINT", export)
+    out = tmp_path / "demo"
+    rc = cli.main(
+        ["demo", "--out", str(out), "--num", "2", "--batch-size", "2", "--quiet"]
+    )
+    assert rc == 0
+    text = capsys.readouterr().out
+    for row in ("log (reactive)", "idm_route (reactive)", "CarPLAN (reactive)"):
+        assert f"| {row} |" in text
+    assert (out / "eval" / "results.md").exists()
+    assert list((out / "eval").glob("*.gif"))
