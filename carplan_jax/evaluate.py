@@ -92,7 +92,9 @@ def carplan_actor(
         glob = policy.to_global(traj, state)
         r, k = out.logits.shape
         best = jnp.argmax(out.logits.reshape(r * k))
-        selected = out.router_selected.reshape(out.router_selected.shape[0], r * k, -1)
+        selected = out.router_selected.reshape(
+            out.router_selected.shape[0], r * k, out.router_selected.shape[-1]
+        )  # (L, R*K, E); L = 0 without SSE
         extra = {
             "experts": selected[:, best],  # (L, E) bool
             "score": jax.nn.softmax(out.logits.reshape(r * k))[best],
