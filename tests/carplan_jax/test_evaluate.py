@@ -109,3 +109,21 @@ def test_demo_on_tiny_checkpoint(tmp_path, tiny, monkeypatch, capsys):
         assert f"| {row} |" in text
     assert (out / "eval" / "results.md").exists()
     assert list((out / "eval").glob("*.gif"))
+
+
+def test_actor_without_moe_layers(syn_scenes):
+    """The PLUTO-style baseline (no SSE/CMD) has zero MoE layers to record."""
+    cfg = _config.override(
+        _config.load_config("tiny"), ["model.use_sse=false", "model.use_dpe=false"]
+    )
+    params = policy.init(jax.random.key(0), cfg)
+    actor = evaluate.carplan_actor(cfg)
+    state = syn_scenes[0]
+    inputs = evaluate.scenario_inputs(state, cfg)
+    out = jax.jit(
+        lambda s, p: actor.select_action(
+            p, s, actor.init(jax.random.key(0), s), jax.random.key(1)
+        )
+    )(state, (params, inputs))
+    assert out.actor_state.extra["experts"].shape == (0, cfg.model.num_experts)
+    assert bool(out.is_controlled[state.object_metadata.sdc_index])
