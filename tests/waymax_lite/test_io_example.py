@@ -145,7 +145,8 @@ def test_encode_decode_round_trip(feats):
 
 def test_object_capacity_keeps_sdc_and_tracks_to_predict(raw, state):
     cfg = DatasetConfig(max_num_objects=16)
-    with pytest.warns(io.TruncationWarning, match="objects: dropped 112 valid") as w:
+    msg = "objects: dropped 112 tracks, 57 of them valid at the current step"
+    with pytest.warns(io.TruncationWarning, match=msg) as w:
         small = io.load_womd_example_bytes(raw, cfg, path="scene.tfrecord", record=3)
     assert len(w) == 1 and "scene.tfrecord: record 3" in str(w[0].message)
     small.validate()
@@ -155,10 +156,10 @@ def test_object_capacity_keeps_sdc_and_tracks_to_predict(raw, state):
     keep_ids = set(meta.ids.tolist())
     prio = full.is_modeled | full.objects_of_interest | full.is_sdc
     assert set(full.ids[prio].tolist()) <= keep_ids
-    # The remaining slots are the nearest to the SDC at t = 10.
+    # The remaining slots come closest to the SDC over the whole scenario.
     t = state.log_trajectory
-    d = np.hypot(t.x[:, 10] - t.x[SDC_SLOT, 10], t.y[:, 10] - t.y[SDC_SLOT, 10])
-    d = np.where(t.valid[:, 10], d, np.inf)
+    d = np.hypot(t.x - t.x[SDC_SLOT], t.y - t.y[SDC_SLOT])
+    d = np.where(t.valid & t.valid[SDC_SLOT], d, np.inf).min(-1)
     rest = np.nonzero(~prio)[0]
     n_rest = 16 - prio.sum()
     nearest = rest[np.argsort(d[rest], kind="stable")[:n_rest]]

@@ -33,6 +33,75 @@ def warn_truncation(what: str, dropped: int, kept: int, path, record) -> None:
     )
 
 
+def raise_first_bad(
+    bad: np.ndarray,
+    values: np.ndarray,
+    reason: str,
+    path,
+    record,
+    field: str,
+    axes: tuple[str, ...] = (),
+) -> None:
+    """Raises `DataError` naming the first True entry of `bad`, if any.
+
+    Args:
+      bad: boolean mask, same shape as `values`.
+      values: the decoded values (the bad one is quoted).
+      reason: e.g. "NaN or inf in a valid slot".
+      field: the record's field (tf.Example key or Scenario field path).
+      axes: names of the axes of `bad` (e.g. ("object", "step")), for the message;
+        the flat index into the field's list is always given.
+    """
+    bad = np.asarray(bad, bool)
+    if not bad.any():
+        return
+    pos = tuple(int(i) for i in np.argwhere(bad)[0])
+    flat = int(np.ravel_multi_index(pos, bad.shape)) if bad.ndim else 0
+    named = ", ".join(f"{a} {p}" for a, p in zip(axes, pos, strict=False))
+    at = f"{named} (index {flat})" if named else f"index {flat}"
+    value = np.asarray(values)[pos] if bad.ndim else np.asarray(values)
+    raise DataError(
+        f"{reason}: {value.item()!r} at {at}; {int(bad.sum())} bad value(s)",
+        path,
+        record,
+        field,
+    )
+
+
+def check_finite(values, valid, path, record, field, axes=()) -> None:
+    """`DataError` if a valid entry of `values` is NaN or inf."""
+    values = np.asarray(values)
+    bad = ~np.isfinite(values) & np.broadcast_to(valid, values.shape)
+    raise_first_bad(
+        bad, values, "NaN or inf in a valid slot", path, record, field, axes
+    )
+
+
+def check_positive(values, valid, path, record, field, axes=()) -> None:
+    """`DataError` if a valid entry of `values` is <= 0 (object sizes)."""
+    values = np.asarray(values)
+    bad = ~(values > 0) & np.broadcast_to(valid, values.shape)
+    raise_first_bad(
+        bad, values, "non-positive size at a valid step", path, record, field, axes
+    )
+
+
+def check_in(values, allowed, valid, path, record, field, what, axes=()) -> None:
+    """`DataError` if a valid entry of `values` is not one of `allowed`."""
+    values = np.asarray(values)
+    ok = np.isin(values, np.asarray(list(allowed)))
+    bad = ~ok & np.broadcast_to(valid, values.shape)
+    raise_first_bad(
+        bad, values, f"{what} outside the WOMD enum", path, record, field, axes
+    )
+
+
+# WOMD enums (spec sections 1.3 to 1.5).
+OBJECT_TYPES = (0, 1, 2, 3, 4)
+ROADGRAPH_TYPES = (0, 1, 2, 3, *range(5, 21))
+LIGHT_STATES = tuple(range(9))
+
+
 def wrap_yaw(yaw: np.ndarray) -> np.ndarray:
     """Wraps angles to [-pi, pi) as float32 (computed in float64)."""
     y = np.mod(np.asarray(yaw, np.float64) + np.pi, 2 * np.pi) - np.pi
@@ -50,42 +119,67 @@ def masked_size(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.broadcast_to(mean, v.shape).astype(np.float32)
 
 
+def closest_approach(xy: np.ndarray, valid: np.ndarray, sdc: int) -> np.ndarray:
+    """`(N,)` min over steps where both are valid of the distance to the SDC [m].
+
+    Args:
+      xy: `(N, T, 2)` positions.
+      valid: `(N, T)` bool.
+      sdc: the SDC's row.
+
+    Returns:
+      `(N,)` float64, inf for a track never valid together with the SDC.
+    """
+    xy = np.asarray(xy, np.float64)
+    both = valid & valid[sdc][None, :]
+    d = np.linalg.norm(xy - xy[sdc][None], axis=-1)
+    return np.where(both, d, np.inf).min(-1, initial=np.inf)
+
+
 def select_objects(
     capacity: int,
     exists: np.ndarray,
     is_sdc: np.ndarray,
     priority: np.ndarray,
-    xy_now: np.ndarray,
-    valid_now: np.ndarray,
+    xy: np.ndarray,
+    valid: np.ndarray,
+    now: int,
     path=None,
     record=None,
 ) -> np.ndarray:
     """Slot indices to keep, in their original order, at most `capacity` of them.
 
-    If more slots exist than `capacity`, keeps the SDC, then `priority` slots
-    (tracks to predict, objects of interest), then the nearest to the SDC at the
-    current step (objects invalid now last), and warns once with the count dropped.
+    If more tracks exist than `capacity`, keeps the SDC, then `priority` tracks
+    (tracks to predict, objects of interest), then the others by their closest
+    approach to the SDC over the whole scenario (`closest_approach`), so a vehicle
+    that comes near the SDC later beats one that was only ever far away; ties keep
+    the slot order. Warns once with what was dropped.
 
     Args:
       capacity: max number of objects A.
       exists: `(N,)` bool, a real track occupies the slot.
       is_sdc: `(N,)` bool.
       priority: `(N,)` bool.
-      xy_now: `(N, 2)` positions at the current step.
-      valid_now: `(N,)` bool validity at the current step.
+      xy: `(N, T, 2)` logged positions.
+      valid: `(N, T)` bool logged validity.
+      now: the current step (for the warning's count).
     """
     idx = np.nonzero(exists)[0]
     if len(idx) <= capacity:
         return idx
     sdc = int(np.argmax(is_sdc))
-    dist = np.linalg.norm(xy_now - xy_now[sdc], axis=-1)
-    if not valid_now[sdc]:
-        dist = np.zeros_like(dist)
-    dist = np.where(valid_now, dist, np.inf)
+    dist = closest_approach(xy, valid, sdc)
     klass = np.where(is_sdc, 0, np.where(priority, 1, 2))
     order = np.lexsort((idx, dist[idx], klass[idx]))
     keep = np.sort(idx[order[:capacity]])
-    warn_truncation("objects", len(idx) - capacity, capacity, path, record)
+    dropped = idx[order[capacity:]]
+    n_now = int(valid[dropped, now].sum())
+    warnings.warn(
+        f"{where_located(path, record)}: objects: dropped {len(dropped)} tracks, "
+        f"{n_now} of them valid at the current step (kept {capacity}, capacity)",
+        TruncationWarning,
+        stacklevel=3,
+    )
     return keep
 
 
@@ -104,17 +198,19 @@ def build_trajectory(fields: dict[str, np.ndarray], valid: np.ndarray) -> dt.Tra
     """`Trajectory` from `(A, T)` arrays; wraps yaw, broadcasts sizes, fills -1.
 
     `fields` holds x, y, z, vel_x, vel_y, yaw, length, width, height and
-    timestamp_micros; invalid entries become -1 (floats and ints).
+    timestamp_micros; invalid entries become -1 (floats and ints), except the
+    sizes, which are the masked mean over valid steps at every step (-1 only for
+    an object that is never valid).
     """
     valid = np.asarray(valid, bool)
     out = {}
     for name in ("x", "y", "z", "vel_x", "vel_y"):
         out[name] = np.where(valid, fields[name], -1.0).astype(np.float32)
     out["yaw"] = np.where(valid, wrap_yaw(fields["yaw"]), np.float32(-1.0))
+    # Sizes at every step, invalid ones included (Waymax's loader): an object
+    # injected after the warm-up must carry its real box, not -1 x -1.
     for name in ("length", "width", "height"):
-        out[name] = np.where(valid, masked_size(fields[name], valid), -1.0).astype(
-            np.float32
-        )
+        out[name] = masked_size(fields[name], valid)
     ts = np.asarray(fields["timestamp_micros"], np.int64)
     out["timestamp_micros"] = np.where(valid, ts, -1).astype(np.int32)
     return dt.Trajectory(valid=valid, **out)

@@ -46,6 +46,7 @@ def read_tfrecord(path: PathLike, check_crc: bool = True) -> Iterator[bytes]:
     """
     path = os.fspath(path)
     with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
         index = 0
         while True:
             header = f.read(_HEADER.size)
@@ -63,10 +64,14 @@ def read_tfrecord(path: PathLike, check_crc: bool = True) -> Iterator[bytes]:
                 raise DataError(
                     "length checksum mismatch (corrupt file)", path, index, "length_crc"
                 )
-            data = f.read(length)
+            # Bounded by what is left of the file: with check_crc=False a corrupt
+            # length must give a DataError, not a huge allocation.
+            left = size - f.tell()
+            data = f.read(min(length, left))
             if len(data) < length:
                 raise DataError(
-                    f"truncated file: {len(data)} of {length} data bytes",
+                    f"truncated file or corrupt length field: {len(data)} of "
+                    f"{length} data bytes left in the file",
                     path,
                     index,
                     "data",

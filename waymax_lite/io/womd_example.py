@@ -149,16 +149,35 @@ def _time_concat(r, prefix, suffix, width, kind):
     return parts
 
 
+_SIZES = ("length", "width", "height")
+
+
 def _trajectory(r, n):
+    valid_parts = [
+        (p == 1).reshape(n, steps)
+        for p, (_, steps) in zip(
+            _time_concat(r, "state", "valid", n, "i"), _PARTS, strict=True
+        )
+    ]
+
     def state(suffix, kind):
         parts = _time_concat(r, "state", suffix, n, kind)
         shaped = [p.reshape(n, s) for p, (_, s) in zip(parts, _PARTS, strict=True)]
+        if kind == "f":
+            for a, ok, (part, _) in zip(shaped, valid_parts, _PARTS, strict=True):
+                key = f"state/{part}/{suffix}"
+                _common.check_finite(a, ok, r.path, r.record, key, _AXES)
+                if suffix in _SIZES:
+                    _common.check_positive(a, ok, r.path, r.record, key, _AXES)
         return np.concatenate(shaped, axis=1)
 
     fields = {dst: state(src, "f") for src, dst in _STATE_FLOATS.items()}
     fields["timestamp_micros"] = state("timestamp_micros", "i")
-    valid = state("valid", "i") == 1
+    valid = np.concatenate(valid_parts, axis=1)
     return fields, valid
+
+
+_AXES = ("object", "step")
 
 
 def _traffic_lights(r, cap):
@@ -176,6 +195,7 @@ def _traffic_lights(r, cap):
     out = {k: tl(k, "f") for k in ("x", "y", "z")}
     state = tl("state", "i")
     lane = tl("id", "i")
+    _check_lights(r, valid, out, state)
     kept = valid[:cap].any(-1).sum()
     if valid.any(-1).sum() > kept:
         _common.warn_truncation(
@@ -199,6 +219,30 @@ def _traffic_lights(r, cap):
     )
 
 
+def _check_lights(r, valid, xyz, state):
+    """Value checks of the (L, T) light arrays, reported per time part."""
+    start = 0
+    for part, steps in _PARTS:
+        sl = slice(start, start + steps)
+        ok = valid[:, sl].T  # the record is time-major
+        for k in ("x", "y", "z"):
+            key = f"traffic_light_state/{part}/{k}"
+            _common.check_finite(
+                xyz[k][:, sl].T, ok, r.path, r.record, key, ("step", "light")
+            )
+        _common.check_in(
+            state[:, sl].T,
+            _common.LIGHT_STATES,
+            ok,
+            r.path,
+            r.record,
+            f"traffic_light_state/{part}/state",
+            "light state",
+            ("step", "light"),
+        )
+        start += steps
+
+
 def _roadgraph(r, cap):
     vk = "roadgraph_samples/valid"
     n_r = len(r.int(vk))
@@ -209,6 +253,20 @@ def _roadgraph(r, cap):
     types = r.int("roadgraph_samples/type", n_r)
     ids = r.int("roadgraph_samples/id", n_r)
     valid = r.int(vk) == 1
+    for key, a in (("roadgraph_samples/xyz", xyz), ("roadgraph_samples/dir", d)):
+        _common.check_finite(
+            a, valid[:, None], r.path, r.record, key, ("sample", "coordinate")
+        )
+    _common.check_in(
+        types,
+        _common.ROADGRAPH_TYPES,
+        valid,
+        r.path,
+        r.record,
+        "roadgraph_samples/type",
+        "roadgraph type",
+        ("sample",),
+    )
     n_valid = int(valid.sum())
     kept = int(valid[:cap].sum())
     if kept < n_valid:
@@ -250,6 +308,13 @@ def _paths(r, config: DatasetConfig):
     ids = r.int("path_samples/id", n_p * n_q).reshape(n_p, n_q)
     arc = r.float("path_samples/arc_length", n_p * n_q).reshape(n_p, n_q)
     on_route = r.int(ok, n_p).reshape(n_p, 1) == 1
+    for key, a, ok_mask in (
+        ("path_samples/xyz", xyz, valid[..., None]),
+        ("path_samples/arc_length", arc, valid),
+    ):
+        _common.check_finite(
+            a, ok_mask, r.path, r.record, key, ("path", "point", "coordinate")
+        )
     kept = int(valid[:p_cap, :q_cap].sum())
     if kept < valid.sum():
         _common.warn_truncation(
@@ -294,14 +359,26 @@ def features_to_state(
 
     exists = ttp != -1
     exists[is_sdc] = True
+    _common.check_in(
+        types,
+        _common.OBJECT_TYPES,
+        exists,
+        path,
+        record,
+        "state/type",
+        "object type",
+        ("object",),
+    )
+    _common.check_finite(ids, exists, path, record, "state/id", ("object",))
     now = dt.CURRENT_INDEX
     keep = _common.select_objects(
         config.max_num_objects,
         exists,
         is_sdc,
         (ttp == 1) | ooi,
-        np.stack([fields["x"][:, now], fields["y"][:, now]], -1),
-        valid[:, now],
+        np.stack([fields["x"], fields["y"]], -1),
+        valid,
+        now,
         path,
         record,
     )
@@ -361,6 +438,8 @@ def load_womd_example_bytes(
 
     Raises:
       DataError: undecodable proto, missing key, wrong list length or type,
-        no SDC or more than one.
+        no SDC or more than one, NaN or inf in a valid slot, an object type,
+        roadgraph type or light state outside WOMD's enums, a non-positive object
+        size at a valid step (the message names the key and the index).
     """
     return features_to_state(decode_example(data, path, record), config, path, record)

@@ -36,6 +36,17 @@ _KINDS = {
     "road_edge": (6, 14, 3),
 }
 _POLYGONS = ("crosswalk", "speed_bump", "driveway")
+_STATE_FIELDS = (
+    "center_x",
+    "center_y",
+    "center_z",
+    "velocity_x",
+    "velocity_y",
+    "heading",
+    "length",
+    "width",
+    "height",
+)
 _INT32 = np.iinfo(np.int32)
 
 
@@ -140,6 +151,10 @@ def _roadgraph(sc, cap, spacing, path, record) -> dt.RoadgraphPoints:
             raise DataError(f"unknown type {sub}", path, record, where + ".type")
         if len(pts) == 0:
             continue
+        field = where + (".position" if kind == "stop_sign" else ".polyline")
+        if kind in _POLYGONS:
+            field = where + ".polygon"
+        _common.check_finite(pts, True, path, record, field, ("point", "coordinate"))
         fid = _int32(feat.id, path, record, f"map_features[{i}].id")
         entries.append((group, i, pts, kind in _POLYGONS, offset + sub, fid))
     entries.sort(key=lambda e: (e[0], e[1]))
@@ -204,6 +219,14 @@ def _traffic_lights(sc, n_t, t_out, cap, path, record) -> dt.TrafficLights:
             lane_ids[slot, t] = _int32(ls.lane, path, record, where + ".lane")
             state[slot, t] = ls.state
             p = ls.stop_point
+            _common.check_finite(
+                np.array([p.x, p.y, p.z]),
+                True,
+                path,
+                record,
+                where + ".stop_point",
+                ("coordinate",),
+            )
             xyz[:, slot, t] = (p.x, p.y, p.z)
             valid[slot, t] = True
     if len(slots) > cap:
@@ -280,8 +303,24 @@ def scenario_to_state(
         )
     arr = np.asarray(rows, np.float64)  # (N, T, 10)
     valid = arr[..., 9] != 0
+    axes = ("track", "state")
+    for i, name in enumerate(_STATE_FIELDS):
+        field = f"tracks.states.{name}"
+        _common.check_finite(arr[..., i], valid, path, record, field, axes)
+        if name in ("length", "width", "height"):
+            _common.check_positive(arr[..., i], valid, path, record, field, axes)
     track_ids = np.array([tr.id for tr in sc.tracks], np.int64)
     types = np.array([tr.object_type for tr in sc.tracks], np.int64)
+    _common.check_in(
+        types,
+        _common.OBJECT_TYPES,
+        True,
+        path,
+        record,
+        "tracks.object_type",
+        "object type",
+        ("track",),
+    )
     is_sdc = np.arange(n) == sdc
     is_modeled = np.zeros(n, bool)
     for j, tp in enumerate(sc.tracks_to_predict):
@@ -309,8 +348,9 @@ def scenario_to_state(
         np.ones(n, bool),
         is_sdc,
         is_modeled | ooi,
-        arr[:, now, :2],
-        valid[:, now],
+        arr[..., :2],
+        valid,
+        now,
         path,
         record,
     )
@@ -379,7 +419,10 @@ def load_scenario_bytes(
       path, record: where the bytes came from, for error messages.
 
     Raises:
-      DataError: undecodable proto, missing SDC, inconsistent counts or indices.
+      DataError: undecodable proto, missing SDC, inconsistent counts or indices,
+        NaN or inf in a valid state or a map point, an object type, map feature
+        type or light state outside WOMD's enums, a non-positive object size at a
+        valid step (the message names the field and the index).
     """
     if not roadgraph_spacing > 0:
         raise ValueError(f"roadgraph_spacing must be > 0, got {roadgraph_spacing}")
