@@ -2,7 +2,8 @@
 
 `generate_scenario(split, index, config)` returns scenario `index` of a named
 split (`synthetic-train` unbounded, `synthetic-val` / `synthetic-test` 1,000
-held-out scenes each) as a `SimulatorState` with 91 steps at 10 Hz, current
+held-out scenes each; `synthetic-dev` 1,000 scenes for closed-loop checkpoint
+selection) as a `SimulatorState` with 91 steps at 10 Hz, current
 index 10, an expert SDC, traffic, pedestrians, cyclists, parked cars, traffic
 lights and a roadgraph with WOMD type ids. Each scenario is a pure function of
 (split seed, index).
@@ -16,6 +17,7 @@ from waymax_lite.synthetic.scenario import (
     generate_batch,
     generate_flat,
     generate_scenario,
+    generate_windows,
     stack_flat,
     state_from_flat,
 )
@@ -33,6 +35,7 @@ __all__ = [
     "generate_batch",
     "generate_flat",
     "generate_scenario",
+    "generate_windows",
     "get_split",
     "iterate_batches",
     "scenario_id",

@@ -90,6 +90,7 @@ class ScenarioInfo:
     raw_vehicle_offroad_steps: int  # before removal: offroad vehicle-steps
     raw_vehicle_steps: int
     sdc_lane_change: bool
+    window: int = 0  # index of the window within its episode (generate_windows)
     network: roads.RoadNetwork = dataclasses.field(repr=False, default=None)
 
 
@@ -472,7 +473,7 @@ def _choose_layout(rng, cfg):
     return names[int(rng.choice(len(names), p=w / w.sum()))]
 
 
-def _simulate(split, index, attempt, cfg):
+def _simulate(split, index, attempt, cfg, extra_steps=0):
     # The layout is drawn from the attempt-0 stream so re-draws keep the layout mix.
     layout = _choose_layout(splits.scenario_rng(split, index, 0), cfg)
     rng = splits.scenario_rng(split, index, attempt)
@@ -484,7 +485,7 @@ def _simulate(split, index, attempt, cfg):
     sdc, movement, lc = _populate(net, rng, sim, cfg)
     rate = float(rng.uniform(0.05, 0.3))
     sdc_lanes = []
-    total = cfg.warmup_steps + NUM_T
+    total = cfg.warmup_steps + NUM_T + extra_steps
     for k in range(total):
         if k >= cfg.warmup_steps:
             sim.record()
@@ -495,10 +496,10 @@ def _simulate(split, index, attempt, cfg):
     return rng, net, sim, sdc, layout, movement, lc, sdc_lanes
 
 
-def _log_arrays(sim, sdc, cfg):
+def _log_arrays(sim, sdc, cfg, start=0):
     n = len(sim.kind)
     H = np.zeros((NUM_T, n, 6))
-    for t, fr in enumerate(sim.history):
+    for t, fr in enumerate(sim.history[start : start + NUM_T]):
         H[t, : len(fr)] = fr
     H = H.transpose(1, 0, 2)  # (n, T, 6)
     x, y, yaw, vx, vy = (H[..., k] for k in range(5))
@@ -538,64 +539,104 @@ def _offroad_steps(x, y, yaw, size, valid, edges, i):
 
 def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig()):
     """Generates scenario `index` of `split` as a dict of numpy arrays + info."""
+    return generate_windows(split, index, cfg)[0]
+
+
+def generate_windows(
+    split: str,
+    index: int,
+    cfg: SyntheticConfig = SyntheticConfig(),
+    num_windows: int = 1,
+    stride: int = 30,
+):
+    """Several WOMD-layout windows of one longer simulated episode.
+
+    The traffic of scenario `index` is simulated for `91 + (num_windows - 1) *
+    stride` logged steps; window w is the 91 steps starting at `w * stride`,
+    assembled like a scenario of its own (objects, routes, lights and
+    `sdc_paths` as seen from that window; current index 10). A window whose SDC
+    leaves the map, goes off-road or overlaps another object is dropped; when
+    all are dropped the episode is re-drawn (up to `cfg.max_attempts`).
+    `num_windows=1` is exactly `generate_flat`.
+
+    Returns:
+      A non-empty list of `(flat, ScenarioInfo)`; `info.window` is w.
+
+    Raises:
+      GenerationError: when no attempt yields an accepted window.
+    """
     from waymax_lite import evaluation
 
+    if num_windows < 1 or stride < 1:
+        raise ValueError(
+            f"need num_windows >= 1 and stride >= 1, got {num_windows}, {stride}"
+        )
+    extra = (num_windows - 1) * stride
     last_err = None
     for attempt in range(cfg.max_attempts):
-        rng, net, sim, sdc, layout, movement, lc, sdc_lanes = _simulate(
-            split, index, attempt, cfg
-        )
-        x, y, yaw, vx, vy, valid, size = _log_arrays(sim, sdc, cfg)
-        if not valid[sdc].all():
-            last_err = "sdc left the map"
-            _FAILS[last_err] += 1
-            continue
-        rg = build_roadgraph(net, cfg.max_num_rg_points)
-        edges = _edge_arrays(rg)
-        off, _ = _offroad_steps(x, y, yaw, size, valid, edges, sdc)
-        if off.any():
-            last_err = "sdc offroad"
-            _FAILS[last_err] += 1
-            continue
-        n = len(sim.kind)
-        otype = np.array(sim.otype)
-        # vehicles offroad (raw rate) -> removed
-        veh = np.array([i != sdc and otype[i] == traffic.VEHICLE for i in range(n)])
-        m = valid & veh[:, None]
-        raw_steps = int(m.sum())
-        raw_off = dropped_off = 0
-        if raw_steps and len(edges[0]):
-            ii, tt = np.nonzero(m)
-            c = _corners(x[ii, tt], y[ii, tt], yaw[ii, tt], size[ii, 0], size[ii, 1])
-            sd = edge_signed_distance(c.reshape(-1, 2), edges).reshape(-1, 4)
-            off_steps = (sd > 0).any(1)
-            raw_off = int(off_steps.sum())
-            bad = np.unique(ii[off_steps])
-            valid[bad] = False
-            dropped_off = len(bad)
-        pairs = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
-        if (
-            len(pairs)
-            and (pairs[:, 1:] == sdc).any()
-            and attempt < cfg.max_attempts - 1
-        ):
-            last_err = "sdc overlap"
-            _FAILS[last_err] += 1
-            continue
-        dropped_ov = 0
-        while len(pairs):
-            cnt = np.bincount(pairs[:, 1:].ravel(), minlength=n)
-            cnt[sdc] = -1
-            worst = int(np.argmax(cnt))
-            valid[worst] = False
-            dropped_ov += 1
-            keep = (pairs[:, 1] != worst) & (pairs[:, 2] != worst)
-            pairs = pairs[keep]
-        break
-    else:
-        raise GenerationError(
-            f"scenario {index} of {split}: {last_err} in all attempts"
-        )
+        sim_out = _simulate(split, index, attempt, cfg, extra_steps=extra)
+        out = []
+        for w in range(num_windows):
+            if num_windows == 1:
+                rng = sim_out[0]
+            else:  # each window its own stream: independent of the others
+                seed = splits.get_split(split).seed
+                rng = np.random.default_rng(
+                    np.random.SeedSequence([seed, int(index), attempt, 1000 + w])
+                )
+            res = _window(
+                split, index, cfg, sim_out, rng, w * stride, attempt, evaluation
+            )
+            if isinstance(res, str):
+                last_err = res
+                _FAILS[res] += 1
+                continue
+            res[1].window = w
+            out.append(res)
+        if out:
+            return out
+    raise GenerationError(f"scenario {index} of {split}: {last_err} in all attempts")
+
+
+def _window(split, index, cfg, sim_out, rng, start, attempt, evaluation):
+    """One accepted window `(flat, info)`, or the reason (str) it is rejected."""
+    _, net, sim, sdc, layout, movement, lc, sdc_lanes = sim_out
+    x, y, yaw, vx, vy, valid, size = _log_arrays(sim, sdc, cfg, start)
+    if not valid[sdc].all():
+        return "sdc left the map"
+    rg = build_roadgraph(net, cfg.max_num_rg_points)
+    edges = _edge_arrays(rg)
+    off, _ = _offroad_steps(x, y, yaw, size, valid, edges, sdc)
+    if off.any():
+        return "sdc offroad"
+    n = len(sim.kind)
+    otype = np.array(sim.otype)
+    # vehicles offroad (raw rate) -> removed
+    veh = np.array([i != sdc and otype[i] == traffic.VEHICLE for i in range(n)])
+    m = valid & veh[:, None]
+    raw_steps = int(m.sum())
+    raw_off = dropped_off = 0
+    if raw_steps and len(edges[0]):
+        ii, tt = np.nonzero(m)
+        c = _corners(x[ii, tt], y[ii, tt], yaw[ii, tt], size[ii, 0], size[ii, 1])
+        sd = edge_signed_distance(c.reshape(-1, 2), edges).reshape(-1, 4)
+        off_steps = (sd > 0).any(1)
+        raw_off = int(off_steps.sum())
+        bad = np.unique(ii[off_steps])
+        valid[bad] = False
+        dropped_off = len(bad)
+    pairs = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
+    if len(pairs) and (pairs[:, 1:] == sdc).any() and attempt < cfg.max_attempts - 1:
+        return "sdc overlap"
+    dropped_ov = 0
+    while len(pairs):
+        cnt = np.bincount(pairs[:, 1:].ravel(), minlength=n)
+        cnt[sdc] = -1
+        worst = int(np.argmax(cnt))
+        valid[worst] = False
+        dropped_ov += 1
+        keep = (pairs[:, 1] != worst) & (pairs[:, 2] != worst)
+        pairs = pairs[keep]
     flat, info = _assemble(
         split,
         index,
@@ -607,7 +648,7 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
         layout,
         movement,
         lc,
-        sdc_lanes,
+        sdc_lanes[start : start + NUM_T],
         x,
         y,
         yaw,
@@ -617,6 +658,7 @@ def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig
         size,
         rg,
         evaluation,
+        t_offset=start,
     )
     info.attempts = attempt + 1
     info.dropped_overlap = dropped_ov
@@ -647,6 +689,7 @@ def _assemble(
     size,
     rg,
     evaluation,
+    t_offset=0,
 ):
     n = len(sim.kind)
     A = cfg.max_num_objects
@@ -753,7 +796,7 @@ def _assemble(
         lane_ids=np.full((L, T), -1, np.int32),
         valid=np.zeros((L, T), bool),
     )
-    times = np.arange(T) * traffic.DT
+    times = (np.arange(T) + t_offset) * traffic.DT
     for k, light in enumerate(net.lights[:L]):
         tl["x"][k], tl["y"][k], tl["z"][k] = light["xy"][0], light["xy"][1], 0.0
         tl["state"][k] = [

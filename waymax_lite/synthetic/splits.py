@@ -1,4 +1,9 @@
-"""Named splits: scenario k of split s is a pure function of (split seed, k)."""
+"""Named splits: scenario k of split s is a pure function of (split seed, k).
+
+Roles: `synthetic-train` trains, `synthetic-dev` selects checkpoints in closed
+loop, `synthetic-val` is the reported benchmark, `synthetic-test` is held out
+from all tuning. Distinct seeds make the splits' scenario streams disjoint.
+"""
 
 from __future__ import annotations
 
@@ -19,6 +24,8 @@ class Split:
 
 SPLITS = {
     "synthetic-train": Split("synthetic-train", 0x5EED_7A1, None, "st"),
+    # Closed-loop checkpoint selection during training (never reported).
+    "synthetic-dev": Split("synthetic-dev", 0x5EED_DE7, 1000, "sd"),
     "synthetic-val": Split("synthetic-val", 0x5EED_0FA1, 1000, "sv"),
     "synthetic-test": Split("synthetic-test", 0x5EED_7E57, 1000, "sx"),
 }
