@@ -220,6 +220,7 @@ def result_record(name: str, agents: str, result: runner.EvalResult) -> dict:
     return {
         "name": name,
         "agents": agents,
+        "protocol": result.protocol,
         "summary": evaluation.to_json(result.summary),
         "num_scenarios": len(result.scenario_ids),
         "seconds": round(result.seconds, 2),

@@ -78,6 +78,25 @@ def valid_non_sdc_mask(state: SimulatorState) -> jax.Array:
     return state.object_metadata.is_valid & ~state.object_metadata.is_sdc
 
 
+def overlapping_at_start(state: SimulatorState) -> jax.Array:
+    """`(..., A)` True for objects whose log box at t = 0 overlaps another's.
+
+    Upstream Waymax's planning environment leaves these to the log instead of the
+    sim agents (articulated buses, pick-ups and drop-offs overlap in the log). As
+    there, validity is not checked: invalid slots hold their placeholder boxes
+    (centre (-1, -1)), so two objects that are both invalid at t = 0 overlap each
+    other and both replay the log.
+    """
+    from waymax_lite import geometry
+
+    log0 = state.log_trajectory.at(0)
+    boxes = jnp.stack([log0.x, log0.y, log0.length, log0.width, log0.yaw], -1)[
+        ..., 0, :
+    ]  # (..., A, 5)
+    everything = jnp.ones(boxes.shape[:-1], bool)
+    return jnp.any(geometry.pairwise_overlap(boxes, everything), axis=-1)
+
+
 # ----------------------------------------------------------------------- helpers
 
 
@@ -173,20 +192,27 @@ def expert_actor(dynamics: Any, mask_fn: MaskFn = sdc_mask) -> Actor:
     return Actor(init=_no_state, select_action=select_action, name="expert")
 
 
-def constant_velocity_actor(mask_fn: MaskFn = non_sdc_mask, dt: float = 0.1) -> Actor:
-    """x += vel_x dt, y += vel_y dt; yaw and velocity unchanged."""
+def constant_velocity_actor(
+    mask_fn: MaskFn = non_sdc_mask, dt: float = 0.1, dynamics: Any = None
+) -> Actor:
+    """Keeps the current velocity: target x += vel_x dt, y += vel_y dt.
+
+    With `dynamics` (spec section 4.3, Waymax's constant-speed actor) the target
+    pose is inverted through the model and stepped forward, so the object moves as
+    that model allows: through `InvertibleBicycleModel` the yaw turns to the
+    velocity heading (within the curvature limit). Without, the target is applied
+    as is and the yaw is held.
+    """
 
     def select_action(params, state, actor_state, rng):
         del params, rng
         cur = state.current_sim_trajectory
-        update = TrajectoryUpdate(
-            x=cur.x + cur.vel_x * dt,
-            y=cur.y + cur.vel_y * dt,
-            yaw=cur.yaw,
-            vel_x=cur.vel_x,
-            vel_y=cur.vel_y,
-            valid=cur.valid,
-        )
+        target = cur.replace(x=cur.x + cur.vel_x * dt, y=cur.y + cur.vel_y * dt)
+        if dynamics is not None:
+            pair = jax.tree.map(lambda a, b: jnp.concatenate([a, b], -1), cur, target)
+            update = dynamics.compute_update(dynamics.inverse(pair, 0), cur)
+        else:
+            update = _update_from_traj(target)
         return ActorOutput(_fill_invalid(update), mask_fn(state), actor_state)
 
     return Actor(init=_no_state, select_action=select_action, name="constant_velocity")
@@ -228,7 +254,7 @@ class IDMConfig:
       invalidate_on_end: at the end of the log: snap to the nearest log point,
         zero velocity, and remove the agent if it still moves faster than
         `end_speed_threshold` (LatentDriver: True; upstream Waymax: False, which
-        extrapolates along the log heading instead).
+        keeps the current velocity and extrapolates along the log heading).
       end_tolerance: nearest log point within this of the last valid log point
         counts as the end [m].
       off_log_tolerance: an advanced point farther than this from its nearest
@@ -450,6 +476,17 @@ def _idm_single(
         vel_x = jnp.where(reached_end, 0.0, vel_x)
         vel_y = jnp.where(reached_end, 0.0, vel_y)
         valid = valid & ~(reached_end & (new_speed > config.end_speed_threshold))
+    else:
+        # Past the end there is no log to follow, so IDM's acceleration has
+        # nothing to act on: keep the current velocity (a parked car stays
+        # parked) and extrapolate along the last log heading.
+        keep = speed * config.dt
+        ex, ey = x + keep * cos, y + keep * sin
+        e_along = hx * (ex - px) + hy * (ey - py)
+        proj_x = jnp.where(reached_end, px + e_along * hx, proj_x)
+        proj_y = jnp.where(reached_end, py + e_along * hy, proj_y)
+        vel_x = jnp.where(reached_end, current.vel_x[:, 0], vel_x)
+        vel_y = jnp.where(reached_end, current.vel_y[:, 0], vel_y)
     col = lambda v: v[:, None]
     update = TrajectoryUpdate(
         x=col(proj_x),

@@ -2,6 +2,7 @@
 
   waymax-lite eval --data synthetic-val --num 100 --policies log,stationary \
       --agents idm --out results.json
+  waymax-lite eval --data synthetic-val --num 100 --compat waymax
   waymax-lite eval --data '/data/womd/validation_tfexample.tfrecord-*' --agents log
   waymax-lite render --data synthetic-val --index 3 --out scene.png
   waymax-lite render --data FILE --index 0 --rollout constant_velocity --out ep.gif
@@ -76,9 +77,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         source = lambda: iter(cached)
     else:
         source = lambda: iter_scenarios(args.data, args.num)
-    rows, payload = {}, {"data": args.data, "num": args.num, "runs": []}
+    rows = {}
+    payload = {"data": args.data, "num": args.num, "compat": args.compat, "runs": []}
     for mode in modes:
-        cfg = rollout.RolloutConfig(agents=mode)
+        cfg = rollout.RolloutConfig(agents=mode, compat=args.compat)
         for policy in policies:
             result = runner.evaluate_policy(
                 source(),
@@ -95,6 +97,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 {
                     "policy": policy,
                     "agents": mode,
+                    "compat": args.compat,
+                    "protocol": result.protocol,
                     "summary": evaluation.to_json(result.summary),
                     "num_scenarios": len(result.scenario_ids),
                     "seconds": round(result.seconds, 3),
@@ -104,7 +108,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                     "scenario_ids": result.scenario_ids,
                 }
             )
-    table = evaluation.results_table(rows)
+    table = evaluation.results_table(rows) + f"\nProtocol: compat={args.compat}\n"
     print(table)
     if args.out:
         out = pathlib.Path(args.out)
@@ -128,7 +132,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     if args.rollout:
         from waymax_lite import rollout, runner
 
-        cfg = rollout.RolloutConfig(agents=args.agents)
+        cfg = rollout.RolloutConfig(agents=args.agents, compat=args.compat)
         actor = runner.builtin_sdc_actor(args.rollout)
         result = jax.jit(lambda s: rollout.rollout(s, actor, cfg))(state)
         final = jax.tree.map(np.asarray, result.final_state)
@@ -157,6 +161,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--num", type=int, default=None, help="max scenarios")
     ev.add_argument("--policies", default="log,constant_velocity,stationary")
     ev.add_argument("--agents", choices=["idm", "log", "both"], default="idm")
+    ev.add_argument(
+        "--compat",
+        choices=["latentdriver", "waymax"],
+        default="latentdriver",
+        help="protocol: LatentDriver's (default) or upstream Waymax's behaviour",
+    )
     ev.add_argument("--batch-size", type=int, default=32)
     ev.add_argument("--out", default=None, help="results JSON path (+ .md table)")
     ev.add_argument("--quiet", action="store_true")
@@ -166,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--index", type=int, default=0)
     rd.add_argument("--rollout", default=None, help="built-in SDC policy to roll out")
     rd.add_argument("--agents", choices=["idm", "log"], default="idm")
+    rd.add_argument(
+        "--compat", choices=["latentdriver", "waymax"], default="latentdriver"
+    )
     rd.add_argument("--out", required=True)
     rd.set_defaults(func=cmd_render)
     return parser

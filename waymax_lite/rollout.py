@@ -25,30 +25,66 @@ from waymax_lite import agents as _agents
 from waymax_lite import datatypes, metrics, simulator
 
 AGENT_MODES = ("idm", "log")
+COMPAT_MODES = ("latentdriver", "waymax")
+
+
+def compat_preset(compat: str) -> dict[str, Any]:
+    """The settings that differ between the two protocols (spec sections 3-5).
+
+    'latentdriver' (the default; our AR/OR/CR/PR tables): IDM agents that reach
+    the end of their log while moving are removed (`invalidate_on_end=True`), an
+    invalid action removes its object (LatentDriver's patch of the update path),
+    every object valid at t = 10 is an IDM agent, the final state t = 90 is not
+    scored. 'waymax' (upstream Waymax): IDM agents at the end of their log keep
+    their velocity, `TrajectoryUpdate.valid` is ignored by the update path,
+    objects whose box overlaps another at log t = 0 replay the log instead of
+    IDM, the final state is scored too.
+    """
+    if compat not in COMPAT_MODES:
+        raise ValueError(
+            f"RolloutConfig.compat must be one of {COMPAT_MODES}, got {compat!r}"
+        )
+    waymax = compat == "waymax"
+    return {
+        "sim": simulator.SimConfig(invalid_action_removes_object=not waymax),
+        "idm": _agents.IDMConfig(invalidate_on_end=not waymax),
+        "score_final_state": waymax,
+        "exclude_overlapping_at_start": waymax,
+    }
 
 
 @dataclasses.dataclass(frozen=True)
 class RolloutConfig:
     """Settings of one closed-loop episode.
 
+    `compat` picks the protocol; the fields that depend on it default to None
+    and are filled from `compat_preset(compat)` on construction, so the config
+    always shows what runs. A value given explicitly wins over the preset.
+
     Attributes:
       num_steps: simulated steps (80 = t 10 -> 90 on WOMD).
       agents: 'idm' (reactive: IDM route policy for every valid non-SDC object) or
         'log' (non-reactive: log playback, objects appear/disappear as logged).
-      sim: validity rules of the update path.
-      idm: IDM parameters.
+      compat: 'latentdriver' (default, LatentDriver's protocol) or 'waymax'
+        (upstream Waymax's behaviour); see `compat_preset`.
+      sim: validity rules of the update path (preset).
+      idm: IDM parameters (preset: `invalidate_on_end`).
       compute_metrics: compute the per-step SDC metrics.
-      score_final_state: also score the state after the last step.
+      score_final_state: also score the state after the last step (preset).
+      exclude_overlapping_at_start: in 'idm' mode, objects whose log box overlaps
+        another at t = 0 replay the log (`agents.overlapping_at_start`) (preset).
       road_edge_points: road-edge points kept near the SDC's log for offroad.
       record_actor_state: stack the SDC actor's state of every step into the output.
     """
 
     num_steps: int = datatypes.NUM_FUTURE_STEPS
     agents: str = "idm"
-    sim: simulator.SimConfig = dataclasses.field(default_factory=simulator.SimConfig)
-    idm: _agents.IDMConfig = dataclasses.field(default_factory=_agents.IDMConfig)
+    compat: str = "latentdriver"
+    sim: simulator.SimConfig | None = None
+    idm: _agents.IDMConfig | None = None
     compute_metrics: bool = True
-    score_final_state: bool = False
+    score_final_state: bool | None = None
+    exclude_overlapping_at_start: bool | None = None
     road_edge_points: int = 1024
     record_actor_state: bool = False
 
@@ -58,12 +94,28 @@ class RolloutConfig:
                 f"RolloutConfig.agents must be one of {AGENT_MODES}, "
                 f"got {self.agents!r}"
             )
+        for name, value in compat_preset(self.compat).items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         if self.num_steps < 1:
             raise ValueError(
                 f"RolloutConfig.num_steps must be >= 1, got {self.num_steps}"
             )
         if self.road_edge_points < 1:
             raise ValueError("RolloutConfig.road_edge_points must be >= 1")
+
+    def protocol(self) -> dict[str, Any]:
+        """What a results file records about the protocol that produced it."""
+        return {
+            "compat": self.compat,
+            "agents": self.agents,
+            "num_steps": self.num_steps,
+            "score_final_state": self.score_final_state,
+            "exclude_overlapping_at_start": self.exclude_overlapping_at_start,
+            "idm_invalidate_on_end": self.idm.invalidate_on_end,
+            "invalid_action_removes_object": self.sim.invalid_action_removes_object,
+            "allow_object_injection": self.sim.allow_object_injection,
+        }
 
 
 @struct.dataclass
@@ -95,10 +147,21 @@ class RolloutOutput:
     actor_states: Any = None
 
 
-def sim_agents_actor(config: RolloutConfig) -> _agents.Actor:
-    """The actor for every object other than the SDC in the given agent mode."""
+def sim_agents_actor(
+    config: RolloutConfig, excluded: jax.Array | None = None
+) -> _agents.Actor:
+    """The actor for every object other than the SDC in the given agent mode.
+
+    Args:
+      config: rollout settings.
+      excluded: `(..., A)` objects left out of IDM control (they replay the log
+        through the update path), e.g. `agents.overlapping_at_start(state)`.
+    """
     if config.agents == "idm":
-        return _agents.idm_route_actor(config.idm, _agents.valid_non_sdc_mask)
+        mask_fn = _agents.valid_non_sdc_mask
+        if excluded is not None:
+            mask_fn = lambda s: _agents.valid_non_sdc_mask(s) & ~excluded  # noqa: E731
+        return _agents.idm_route_actor(config.idm, mask_fn)
     return _agents.log_playback_actor(_agents.non_sdc_mask)
 
 
@@ -136,7 +199,10 @@ def rollout(
     if rng is None:
         rng = jax.random.key(0)
     state = simulator.reset(scenario)
-    others = sim_agents_actor(config)
+    excluded = None
+    if config.agents == "idm" and config.exclude_overlapping_at_start:
+        excluded = _agents.overlapping_at_start(state)
+    others = sim_agents_actor(config, excluded)
     # Scenario constants of the metrics, computed once instead of every step.
     road_edges = metrics.prefilter_road_edges(state, config.road_edge_points)
     route_table = metrics.prepare_route_table(state)

@@ -28,14 +28,17 @@ def builtin_sdc_actor(name: str) -> agents.Actor:
 
     'log': log playback of the SDC (the "Logged Oracle"); 'expert': inverse of the
     log through the bicycle model, then forward (kinematically limited replay);
-    'constant_velocity': keeps its current velocity; 'stationary': stays put.
+    'constant_velocity': keeps its current velocity, stepped through the bicycle
+    model (its yaw turns to the velocity heading); 'stationary': stays put.
     """
     if name == "log":
         return agents.log_playback_actor(agents.sdc_mask)
     if name == "expert":
         return agents.expert_actor(dynamics.InvertibleBicycleModel(), agents.sdc_mask)
     if name == "constant_velocity":
-        return agents.constant_velocity_actor(agents.sdc_mask)
+        return agents.constant_velocity_actor(
+            agents.sdc_mask, dynamics=dynamics.InvertibleBicycleModel()
+        )
     if name == "stationary":
         return agents.stationary_actor(agents.sdc_mask)
     raise ValueError(f"unknown SDC policy {name!r}; choose from {BUILTIN_POLICIES}")
@@ -51,6 +54,8 @@ class EvalResult:
       scenario_ids: the N scenario ids in evaluation order.
       seconds: wall time of the rollouts (compile included).
       scenario_steps: N x simulated steps.
+      protocol: `RolloutConfig.protocol()` of the run (compat mode and the
+        settings it selects); results files record it.
     """
 
     episodes: dict[str, np.ndarray]
@@ -58,6 +63,7 @@ class EvalResult:
     scenario_ids: list[str]
     seconds: float
     scenario_steps: int
+    protocol: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def batches(
@@ -191,4 +197,5 @@ def evaluate_policy(
         scenario_ids=ids,
         seconds=seconds,
         scenario_steps=offset * config.num_steps,
+        protocol=config.protocol(),
     )

@@ -302,9 +302,17 @@ def test_idm_log_end(invalidate):
         assert float(sim.x[1, gone[0] - 1]) <= 20.0 + 1e-4
     else:
         assert bool(sim.valid[1, :51].all())
-        assert float(sim.x[1, 50]) > 40.0  # extrapolated along the log heading
-        # Upstream behaviour: with no lead a parked object creeps forward.
-        assert float(sim.x[2, 50]) > -40.0
+        # Past its log end (x = 20 at t = 30) the object keeps its velocity and
+        # is extrapolated along the last log heading: constant speed, straight.
+        speed = np.hypot(np.asarray(sim.vel_x[1]), np.asarray(sim.vel_y[1]))
+        np.testing.assert_allclose(speed[36:51], speed[35], rtol=1e-5)
+        assert speed[35] > 10.0  # IDM accelerated it while it had a log
+        step = np.diff(np.asarray(sim.x[1, 36:51]))
+        np.testing.assert_allclose(step, speed[35] * 0.1, rtol=1e-4)
+        assert float(sim.x[1, 50]) > 40.0
+        # Upstream behaviour: a parked object at its log end stays at rest.
+        np.testing.assert_allclose(sim.x[2, 10:51], -40.0)
+        np.testing.assert_allclose(sim.vel_x[2, 10:51], 0.0)
         np.testing.assert_allclose(sim.y[1, 10:51], 0.0, atol=1e-5)
 
 

@@ -27,6 +27,11 @@ def test_eval_on_real_womd_file(womd_example_path, tmp_path, capsys):
     assert runs["log"]["scenario_ids"] == ["a3bb37c25ce56418"]
     assert runs["stationary"]["summary"]["PR"] < 20.0
     assert (tmp_path / "res.md").read_text().startswith("| Model")
+    # Every results file says which protocol produced it.
+    assert payload["compat"] == "latentdriver"
+    assert runs["log"]["protocol"]["compat"] == "latentdriver"
+    assert runs["log"]["protocol"]["idm_invalidate_on_end"] is True
+    assert "Protocol: compat=latentdriver" in (tmp_path / "res.md").read_text()
 
 
 def test_eval_rejects_unknown_policy(capsys):
