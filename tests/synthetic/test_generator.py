@@ -171,7 +171,7 @@ def test_road_edges_drivable_on_the_left():
     far_left = p - 60.0 * right
     vals = np.asarray(sd(np.stack([p, far_right, far_left]).astype(np.float32)))
     assert vals[0] < 0  # lane centre on-road
-    assert vals[1] > 0 or vals[2] > 0  # beyond a kerb is off-road
+    assert vals[1] > 0 and vals[2] > 0  # beyond the kerb on either side: off-road
     off = [
         metrics.sdc_offroad(
             state.replace(sim_trajectory=state.log_trajectory, timestep=t), rg

@@ -22,9 +22,12 @@ def test_write_split_reads_back_bit_identically(tmp_path):
     assert state.shape == (2,)
     np.testing.assert_array_equal(extra["index"], [3, 4])
     ref, infos = S.generate_batch("synthetic-val", [3, 4])
-    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(ref), strict=False):
+    assert jax.tree.structure(state) == jax.tree.structure(ref)
+    leaves = jax.tree.leaves(state)
+    assert len(leaves) > 10
+    for a, b in zip(leaves, jax.tree.leaves(ref), strict=True):
         a, b = np.asarray(a), np.asarray(b)
-        assert a.dtype == b.dtype and np.array_equal(a, b)
+        assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
     np.testing.assert_array_equal(extra["intention"], [i.intention for i in infos])
 
 

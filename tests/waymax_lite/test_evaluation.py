@@ -212,4 +212,5 @@ def test_intention_real_scene(womd_example_path):
     log = state.log_trajectory
     xy = np.stack([np.asarray(log.x)[sdc], np.asarray(log.y)[sdc]], -1)
     c = ev.intention_class(xy, np.asarray(log.yaw)[sdc], np.asarray(log.valid)[sdc])
-    assert c in range(5)
+    # The logged SDC turns left: its yaw goes from -1.96 to -0.44 rad (+1.5).
+    assert c == ev.TURNING_LEFT

@@ -49,3 +49,54 @@ def test_frames_roundtrip_and_jit():
     o, yaw = jnp.array([3.0, -1.0]), jnp.array(0.7)
     back = jax.jit(geometry.from_frame)(geometry.to_frame(pts, o, yaw), o, yaw)
     np.testing.assert_allclose(back, pts, atol=1e-5)
+
+
+def _both_ways(a, b):
+    a, b = jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32)
+    ab, ba = bool(geometry.has_overlap(a, b)), bool(geometry.has_overlap(b, a))
+    assert ab == ba
+    return ab
+
+
+def test_small_box_inside_big_one():
+    # No edge of the big box meets the small one; every projection nests.
+    big = [0.0, 0.0, 10.0, 6.0, 0.4]
+    assert _both_ways(big, [0.5, -0.3, 1.0, 0.5, 1.2])
+    assert _both_ways(big, [0.0, 0.0, 10.0, 6.0, 0.4])  # identical
+    assert not _both_ways(big, [20.0, 0.0, 1.0, 0.5, 1.2])
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.3, np.pi / 4])
+def test_plus_sign_cross_without_corners_inside(yaw):
+    # A 6 x 1 bar and a 1 x 6 bar crossing at their centres: no corner of
+    # either box lies inside the other, yet they overlap.
+    a = [0.0, 0.0, 6.0, 1.0, yaw]
+    b = [0.0, 0.0, 1.0, 6.0, yaw]
+    ca = np.asarray(geometry.box_corners(jnp.asarray(a)))
+    local = np.asarray(geometry.to_frame(jnp.asarray(ca), jnp.zeros(2), yaw))
+    assert (np.abs(local[:, 0]) > 0.5).all()  # a's corners outside b
+    assert _both_ways(a, b)
+    # Shifted along the long bar past b's half-width: apart.
+    shift = 3.6 * np.array([np.cos(yaw), np.sin(yaw)])
+    assert not _both_ways(a, [shift[0], shift[1], 1.0, 6.0, yaw])
+
+
+def test_rotated_touching_boxes():
+    r = np.sqrt(2.0)
+    a = [0.0, 0.0, 2.0, 2.0, np.pi / 4]
+    # Face to face along a's 45-degree axis: centres 2 m apart touch.
+    for d, expected in ((2.0, False), (2.0 - 1e-3, True), (2.0 + 1e-3, False)):
+        assert _both_ways(a, [d / r, d / r, 2.0, 2.0, np.pi / 4]) is expected
+    # A diamond's corner touching an axis-aligned box's face.
+    square = [0.0, 0.0, 2.0, 2.0, 0.0]
+    for x, expected in ((1 + r, False), (1 + r - 1e-3, True), (1 + r + 1e-3, False)):
+        assert _both_ways(square, [x, 0.0, 2.0, 2.0, np.pi / 4]) is expected
+
+
+def test_zero_size_boxes_never_overlap():
+    # A zero-size box has zero-length projections: strictly, no overlap.
+    big = [0.0, 0.0, 4.0, 2.0, 0.2]
+    assert not _both_ways(big, [0.0, 0.0, 0.0, 0.0, 0.0])
+    assert not _both_ways([1.0, 1.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0, 0.0])
+    # A zero-width (segment) box also has no area to share.
+    assert not _both_ways(big, [0.0, 0.0, 3.0, 0.0, 0.0])

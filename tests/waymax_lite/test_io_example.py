@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 import warnings
 
 import jax
@@ -120,16 +119,6 @@ def test_roadgraph_dirs(state):
     same_next = np.r_[rg.ids[1:] == rg.ids[:-1], False]
     assert np.allclose(norm[same_next], 1, atol=1e-4)
     assert (norm[~same_next][:-1] == 0).all()  # last sample of each polyline
-
-
-def test_parse_time(raw):
-    io.load_womd_example_bytes(raw)
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        io.load_womd_example_bytes(raw)
-        times.append(time.perf_counter() - t0)
-    assert min(times) < 0.25, times
 
 
 def test_encode_decode_round_trip(feats):

@@ -212,6 +212,25 @@ def test_offroad_z_stretch_separates_overpass():
     assert float(J.offroad(st_up).value[0]) == 1.0
 
 
+def test_offroad_z_stretch_factor_is_two():
+    # Query at (0, 2, z=0). Ground edge y=0, z=0: on-road, d^2 = 4. A raised
+    # edge at y=2.5 (the query is on its right: offroad), xy d^2 = 0.25, height
+    # dz. Nearest is the raised edge iff 0.25 + (s dz)^2 < 4: with s = 2 for
+    # dz < 0.968, with s = 1 for dz < 1.936. dz = 1.5 separates the two.
+    q = jnp.array([[0.0, 2.0]])
+    for dz, expected_offroad in ((0.5, True), (1.5, False), (2.5, False)):
+        rg = concat_rg(
+            straight_edge(y=0.0, z=0.0, ident=1),
+            straight_edge(y=2.5, z=dz, ident=2),
+        )
+        d, _ = J.signed_distance_to_road_edge(q, jnp.zeros(1), rg)
+        assert (float(d[0]) > 0) is expected_offroad, dz
+        # The prefilter uses the same stretched distance.
+        st = make_state(make_traj(static_xy([[0, 2.0]]), length=0.2, width=0.2), rg)
+        rs = J.sdc_offroad(st, J.prefilter_road_edges(st, k=8))
+        assert (float(rs.value) == 1.0) is expected_offroad, dz
+
+
 def test_offroad_polyline_end_sign_zero():
     # A single road-edge sample with dir = 0 (polyline end) is nearest to every
     # corner: sign 0 -> distance 0 -> not offroad, wherever the box is.
