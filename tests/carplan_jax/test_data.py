@@ -76,20 +76,34 @@ def test_stack_and_pad():
 
 
 def test_prefetcher_keeps_order_and_bounds_the_queue():
-    produced = []
+    size = 2
+    taken = [0]
+    produced = []  # (item, batches the consumer had taken when it was made)
 
     def source():
         for i in range(20):
-            produced.append(i)
+            produced.append((i, taken[0]))
             yield i
 
-    with data.Prefetcher(source(), size=2, transform=lambda x: x * 10) as it:
-        time.sleep(0.2)
-        # At most `size` queued plus one being put: the producer is bounded.
-        assert len(produced) <= 4
-        out = list(it)
+    out = []
+    with data.Prefetcher(source(), size=size, transform=lambda x: x * 10) as it:
+        # Let the producer run ahead until it must block on the full queue.
+        deadline = time.monotonic() + 60.0
+        while len(produced) < size + 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.1)
+        for x in it:
+            out.append(x)
+            taken[0] += 1
     assert out == [i * 10 for i in range(20)]
     assert it.stats.batches == 20
+    # Item i is made only after i - 1 is queued, and the queue holds at most
+    # `size`: i <= taken + size + 1 (+1: a batch got but not yet counted).
+    # An unbounded queue lets the producer make all 20 before any is taken.
+    assert len(produced) == 20
+    ahead = [i - t for i, t in produced]
+    assert max(ahead) <= size + 1, produced
+    assert max(ahead) >= size  # it did run ahead and fill the queue
 
 
 def test_prefetcher_reraises_producer_errors():
@@ -115,19 +129,25 @@ def test_prefetcher_close_stops_an_endless_producer():
     next(it)
     it.close()
     assert not it._thread.is_alive()
-    assert threading.active_count() >= 1
+    assert it._thread not in threading.enumerate()
 
 
-def test_prefetcher_measures_waiting():
+def test_prefetcher_measures_producer_time(monkeypatch):
+    # A fake clock that only the source advances (1 s per batch): the figures
+    # are exact, whatever the machine's load (real timings: bench/bench_input.py).
+    clock = [0.0]
+    monkeypatch.setattr(data.time, "perf_counter", lambda: clock[0])
+
     def slow():
         for i in range(3):
-            time.sleep(0.05)
+            clock[0] += 1.0
             yield i
 
     with data.Prefetcher(slow(), size=1) as it:
-        list(it)
-    assert it.stats.wait_s > 0.05
-    assert it.stats.produce_s > 0.1
+        assert list(it) == [0, 1, 2]
+    assert it.stats.produce_s == 3.0
+    assert 0.0 <= it.stats.wait_s <= 3.0
+    assert it.stats.batches == 3
 
 
 def test_expand_paths(tmp_path):

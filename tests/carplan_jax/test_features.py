@@ -133,6 +133,28 @@ def test_real_womd_scene(womd_example_path, tiny_cfg):
     # AV at the origin heading +x: its first future step is just ahead.
     fut = np.asarray(item.targets.av_future)
     assert 0.0 < fut[0, 0] < 2.0 and abs(fut[0, 1]) < 0.5 and abs(fut[0, 2]) < 0.2
-    # Heading +x: the AV's history lies behind it (x < 0).
+    # Heading +x: the AV's logged history lies behind it (x < 0).
     sdc = int(np.argmax(np.asarray(st.object_metadata.is_sdc)))
-    del sdc
+    log = st.log_trajectory
+    xy = np.stack([np.asarray(log.x), np.asarray(log.y)], -1)  # (A, 91, 2)
+    origin, yaw = xy[sdc, 10], float(np.asarray(log.yaw)[sdc, 10])
+    c, s = np.cos(yaw), np.sin(yaw)
+    to_av = lambda p: (p - origin) @ np.array([[c, -s], [s, c]])
+    assert (to_av(xy[sdc, :10])[:, 0] < 0).all()
+    # Each agent's feature history is its logged frames 0..10 in that AV frame,
+    # oldest first, current last; invalid frames are zero.
+    h = fc.num_history
+    idx, pos, valid = (
+        np.asarray(x) for x in (f.agent_index, f.agent_pos, f.agent_valid)
+    )
+    assert (idx[f.agent_mask] != sdc).all()
+    checked = 0
+    for i in np.flatnonzero(idx >= 0):
+        a = idx[i]
+        want_valid = np.asarray(log.valid)[a, 11 - h : 11]
+        np.testing.assert_array_equal(valid[i], want_valid)
+        want = to_av(xy[a, 11 - h : 11])
+        np.testing.assert_allclose(pos[i][want_valid], want[want_valid], atol=2e-2)
+        np.testing.assert_array_equal(pos[i][~want_valid], 0.0)
+        checked += 1
+    assert checked > 10
