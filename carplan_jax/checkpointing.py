@@ -80,7 +80,25 @@ def open_manager(
         enable_async_checkpointing=True,
     )
     path = pathlib.Path(directory).absolute()
-    return ocp.CheckpointManager(path, options=options)
+    # Handlers registered up front: reading metadata (the resume pre-check)
+    # before any save/restore would otherwise warn, for every item, that it
+    # "was found in the checkpoint, but could not be restored".
+    registry = ocp.handlers.DefaultCheckpointHandlerRegistry()
+    for name, handler in (
+        ("state", ocp.StandardCheckpointHandler),
+        ("config", ocp.JsonCheckpointHandler),
+        ("data", ocp.JsonCheckpointHandler),
+    ):
+        for args_cls in _ARGS[name]:
+            registry.add(name, args_cls, handler)
+    return ocp.CheckpointManager(path, options=options, handler_registry=registry)
+
+
+_ARGS = {
+    "state": (ocp.args.StandardSave, ocp.args.StandardRestore),
+    "config": (ocp.args.JsonSave, ocp.args.JsonRestore),
+    "data": (ocp.args.JsonSave, ocp.args.JsonRestore),
+}
 
 
 def _metric_value(metrics: Any, name: str, mode: str) -> float:

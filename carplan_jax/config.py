@@ -266,12 +266,24 @@ class TrainConfig:
       num_steps: optimisation steps.
       seed: base PRNG seed.
       log_every: steps between metric logs.
+      eval_every, eval_size, synthetic_pool, num_workers, train_samples,
+        windows_per_scene, window_stride, closed_loop_every, closed_loop_scenes:
+        as in `train.TrainConfig` (same defaults), so presets can set them.
     """
 
     batch_size: int = 32
     num_steps: int = 100_000
     seed: int = 0
     log_every: int = 100
+    eval_every: int = 500
+    eval_size: int = 128
+    synthetic_pool: int = 2048
+    num_workers: int = 1
+    train_samples: int = 0
+    windows_per_scene: int = 8
+    window_stride: int = 10
+    closed_loop_every: int = 0
+    closed_loop_scenes: int = 0
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,6 +12,14 @@ Sources:
 For finite sources (shards, WOMD) the scenes are loaded once, then every epoch is
 a seeded permutation (again a pure function of `(seed, step)`).
 
+With `train.train_samples > 0` the synthetic training set is written ONCE to
+on-disk shards of ready samples (`write_sample_store`, a pool of worker
+processes, one directory per shard and one memory-mapped `.npy` per leaf) keyed
+by the generator code, the synthetic config, the feature config and the window
+settings, and later runs reuse it; every generated episode gives several samples
+(`synthetic.generate_windows`: windows of 91 steps, `train.window_stride` steps
+apart, each a WOMD-layout scenario with current index 10).
+
 Each scenario becomes one sample at the current step (index 10): reference lines
 are built on the host once per scenario, then `features.build_features` and
 `features.build_targets` run on it. Samples are stacked into batches along a new
@@ -285,11 +293,12 @@ class SampleBuilder:
     the CPU device (one compilation per chunk size).
     """
 
-    def __init__(self, feature_config: Any, chunk: int = 32):
+    def __init__(self, feature_config: Any, chunk: int = 32, fixed_chunk: bool = False):
         from carplan_jax import features as _features  # noqa: PLC0415
 
         self.config = feature_config
         self.chunk = chunk
+        self.fixed_chunk = fixed_chunk  # always pad to `chunk`: one compilation
         self._fn = jax.jit(
             jax.vmap(lambda s, r: _features.build_batch_item(s, r, feature_config))
         )
@@ -304,7 +313,8 @@ class SampleBuilder:
             chunk = list(states[lo : lo + self.chunk])
             n = len(chunk)
             refs = [_ref.build_reference_lines(s, self.config) for s in chunk]
-            size = self.chunk if len(states) > self.chunk else n
+            big = self.fixed_chunk or len(states) > self.chunk
+            size = self.chunk if big else n
             chunk += [chunk[-1]] * (size - n)
             refs += [refs[-1]] * (size - n)
             st, rl = stack(chunk), stack(refs)
@@ -328,6 +338,11 @@ def _generate_one(args: tuple[str, int, Any]):
     return flat
 
 
+# Splits training must never read (`synthetic-dev` only through
+# `evaluate.dev_scenarios`, for closed-loop checkpoint selection).
+NEVER_TRAIN_SPLITS = (BENCHMARK_SPLIT, "synthetic-test", "synthetic-dev")
+
+
 def generate_states(
     indices: Sequence[int],
     synthetic_config: Any = None,
@@ -344,8 +359,9 @@ def generate_states(
     """
     from waymax_lite import synthetic  # noqa: PLC0415
 
-    if split == BENCHMARK_SPLIT:
-        raise DataError(f"training data must never use the benchmark split {split!r}")
+    if split in NEVER_TRAIN_SPLITS:
+        kind = "benchmark split" if split == BENCHMARK_SPLIT else "held-out split"
+        raise DataError(f"training data must never use the {kind} {split!r}")
     cfg = synthetic.SyntheticConfig() if synthetic_config is None else synthetic_config
     jobs = [(split, int(i), cfg) for i in indices]
     if num_workers > 0 and len(jobs) > 1:
@@ -427,6 +443,299 @@ def load_table(path: str, like: Any) -> SampleTable:
             for kp, _ in jax.tree_util.tree_leaves_with_path(like)
         ]
     return SampleTable(jax.tree.unflatten(jax.tree.structure(like), leaves))
+
+
+# ----------------------------------------------------------------------------
+# On-disk sample store: the synthetic training set, written once.
+
+STORE_VERSION = 1
+# Code whose change makes stored samples stale (hashed into the store key).
+_FINGERPRINT_FILES = (
+    "waymax_lite/synthetic/*.py",
+    "carplan_jax/features.py",
+    "carplan_jax/reference_lines.py",
+)
+
+
+def code_fingerprint() -> str:
+    """A hash of the generator and feature code (part of every store key)."""
+    import hashlib  # noqa: PLC0415
+    import pathlib  # noqa: PLC0415
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for pattern in _FINGERPRINT_FILES:
+        for path in sorted(root.glob(pattern)):
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _batch_from_paths(arrays: dict[str, Any]) -> Any:
+    """A `types.Batch` from `{'.features.x': array, '.targets.y': array, ...}`."""
+    from carplan_jax import types  # noqa: PLC0415
+
+    parts: dict[str, dict[str, Any]] = {"features": {}, "targets": {}}
+    for path, value in arrays.items():
+        _, section, name = path.split(".", 2)
+        parts[section][name] = value
+    try:
+        return types.Batch(
+            features=types.Features(**parts["features"]),
+            targets=types.Targets(**parts["targets"]),
+        )
+    except TypeError as e:
+        raise DataError(
+            f"stored samples do not match the current types.Batch fields: {e}"
+        ) from e
+
+
+class SampleStore:
+    """Ready samples in on-disk shards, read with bounded memory.
+
+    Layout: `root/key.json` (what the samples were made from), `root/shard-KKKKK/`
+    with one `<leaf path>.npy` per `types.Batch` leaf `[n_k, ...]` and
+    `meta.json` (`{"count": n_k}`), written atomically (temporary directory,
+    then rename). Arrays are memory-mapped: `take` reads only the rows asked for.
+
+    Attributes:
+      root: the store directory.
+      counts: samples per shard used (in shard order).
+      limit: the number of samples exposed (the first `limit` of the shards).
+    """
+
+    def __init__(self, root: str, counts: Sequence[int], limit: int):
+        self.root = root
+        self.counts = [int(c) for c in counts]
+        self.limit = int(min(limit, sum(self.counts)))
+        self._ends = np.cumsum(self.counts)
+        self._maps: dict[int, dict[str, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return self.limit
+
+    def _shard(self, k: int) -> dict[str, np.ndarray]:
+        import os  # noqa: PLC0415
+
+        if k not in self._maps:
+            d = _shard_dir(self.root, k)
+            names = sorted(f for f in os.listdir(d) if f.endswith(".npy"))
+            self._maps[k] = {
+                n[: -len(".npy")]: np.load(os.path.join(d, n), mmap_mode="r")
+                for n in names
+            }
+        return self._maps[k]
+
+    def take(self, indices: np.ndarray) -> Any:
+        """Samples at `indices` (in `[0, len)`) as a numpy `types.Batch` `[n, ...]`."""
+        idx = np.asarray(indices, np.int64).reshape(-1)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.limit):
+            raise DataError(f"sample index out of range [0, {self.limit})")
+        shard = np.searchsorted(self._ends, idx, side="right")
+        local = idx - np.concatenate([[0], self._ends])[shard]
+        out: dict[str, np.ndarray] = {}
+        for k in np.unique(shard):
+            sel = np.nonzero(shard == k)[0]
+            for name, arr in self._shard(int(k)).items():
+                if name not in out:
+                    out[name] = np.empty((len(idx), *arr.shape[1:]), arr.dtype)
+                out[name][sel] = arr[local[sel]]
+        return _batch_from_paths(out)
+
+
+def _shard_dir(root: str, k: int) -> str:
+    import os  # noqa: PLC0415
+
+    return os.path.join(root, f"shard-{k:05d}")
+
+
+def _shard_count(root: str, k: int) -> int | None:
+    import json  # noqa: PLC0415
+    import os  # noqa: PLC0415
+
+    meta = os.path.join(_shard_dir(root, k), "meta.json")
+    if not os.path.exists(meta):
+        return None
+    with open(meta) as f:
+        return int(json.load(f)["count"])
+
+
+_WORKER_BUILDERS: dict[Any, SampleBuilder] = {}
+
+
+def _write_shard(job: tuple) -> tuple[int, int]:
+    """Worker: generates shard k's episodes, builds their samples, writes them."""
+    import json  # noqa: PLC0415
+    import os  # noqa: PLC0415
+    import shutil  # noqa: PLC0415
+
+    from waymax_lite import synthetic  # noqa: PLC0415
+
+    root, k, lo, hi, syn_cfg, feature_config, windows, stride = job
+    cfg = synthetic.SyntheticConfig() if syn_cfg is None else syn_cfg
+    builder = _WORKER_BUILDERS.get(feature_config)
+    if builder is None:
+        builder = SampleBuilder(feature_config, fixed_chunk=True)
+        _WORKER_BUILDERS[feature_config] = builder
+    flats = []
+    for i in range(lo, hi):
+        try:
+            res = synthetic.generate_windows(TRAIN_SPLIT, i, cfg, windows, stride)
+        except synthetic.GenerationError:
+            continue
+        flats.extend(f for f, _ in res)
+    if not flats:
+        raise DataError(f"shard {k}: the generator rejected every scene {lo}..{hi}")
+    samples = builder([synthetic.state_from_flat(f) for f in flats])
+    final = _shard_dir(root, k)
+    tmp = f"{final}.tmp{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    os.makedirs(tmp)
+    for kp, leaf in jax.tree_util.tree_leaves_with_path(samples):
+        np.save(os.path.join(tmp, jax.tree_util.keystr(kp) + ".npy"), np.asarray(leaf))
+    with open(os.path.join(tmp, "meta.json"), "w") as f:
+        json.dump({"count": len(flats), "scenes": [lo, hi]}, f)
+    shutil.rmtree(final, ignore_errors=True)
+    os.replace(tmp, final)
+    return k, len(flats)
+
+
+def store_key(
+    feature_config: Any,
+    synthetic_config: Any = None,
+    *,
+    windows: int = 8,
+    stride: int = 10,
+    scenes_per_shard: int = 64,
+    first_scene: int = HOLDOUT_SIZE,
+) -> dict[str, Any]:
+    """What a sample store is made from (its directory name is this key's hash).
+
+    The sample count is not part of the key: a larger target extends the store.
+    """
+    return {
+        "version": STORE_VERSION,
+        "code": code_fingerprint(),
+        "synthetic": repr(synthetic_config),
+        "features": dataclasses.asdict(feature_config),
+        "windows": int(windows),
+        "stride": int(stride),
+        "scenes_per_shard": int(scenes_per_shard),
+        "first_scene": int(first_scene),
+    }
+
+
+def write_sample_store(
+    cache_dir: str | None,
+    num_samples: int,
+    feature_config: Any,
+    synthetic_config: Any = None,
+    *,
+    windows: int = 8,
+    stride: int = 10,
+    scenes_per_shard: int = 64,
+    num_workers: int = 1,
+    progress: bool = True,
+    first_scene: int = HOLDOUT_SIZE,
+) -> SampleStore:
+    """Writes (or reuses, or extends) the synthetic training set on disk.
+
+    Shard k holds every accepted window of the train-split episodes
+    `[first_scene + k * scenes_per_shard, first_scene + (k + 1) * scenes_per_shard)`
+    (never the held-out range below `HOLDOUT_SIZE`); shards already on disk are
+    reused, so an interrupted write resumes and a later run with the same key
+    starts at once. With `num_workers > 1` shards are written by that many
+    processes in parallel.
+
+    Args:
+      cache_dir: root of the cache ('' or None: ~/.cache/carplan_jax).
+      num_samples: distinct samples the store must hold (the first ones are used).
+      feature_config: the model's `FeatureConfig`.
+      synthetic_config: `waymax_lite.synthetic.SyntheticConfig` (None: default).
+      windows, stride: `synthetic.generate_windows` settings per episode.
+      scenes_per_shard: episodes per shard (at most `num_samples / windows`).
+      num_workers: writer processes.
+      progress: show a progress bar.
+      first_scene: first train-split scene index.
+
+    Returns:
+      The `SampleStore` of the first `num_samples` samples.
+    """
+    import json  # noqa: PLC0415
+    import os  # noqa: PLC0415
+
+    if num_samples < 1:
+        raise DataError("a sample store needs num_samples >= 1")
+    # Small stores (tests, `tiny`) in small shards: no episode generated in vain.
+    scenes_per_shard = max(1, min(scenes_per_shard, -(-num_samples // windows)))
+    key = store_key(
+        feature_config,
+        synthetic_config,
+        windows=windows,
+        stride=stride,
+        scenes_per_shard=scenes_per_shard,
+        first_scene=first_scene,
+    )
+    path = _cache_path(cache_dir or "", "samples", key)[: -len(".npz")]
+    os.makedirs(path, exist_ok=True)
+    with open(os.path.join(path, "key.json"), "w") as f:
+        json.dump(key, f, indent=1, default=str)
+    bar = None
+    while True:
+        counts: list[int] = []
+        while (c := _shard_count(path, len(counts))) is not None:
+            counts.append(c)
+        if sum(counts) >= num_samples:
+            break
+        per = np.mean(counts) if counts else scenes_per_shard * windows * 0.9
+        need = int(np.ceil((num_samples - sum(counts)) / max(per, 1.0)))
+        todo = [
+            k
+            for k in range(len(counts), len(counts) + need)
+            if _shard_count(path, k) is None
+        ] or [len(counts)]
+        jobs = [
+            (
+                path,
+                k,
+                first_scene + k * scenes_per_shard,
+                first_scene + (k + 1) * scenes_per_shard,
+                synthetic_config,
+                feature_config,
+                windows,
+                stride,
+            )
+            for k in todo
+        ]
+        if progress and bar is None:
+            from tqdm.auto import tqdm  # noqa: PLC0415
+
+            bar = tqdm(total=num_samples, initial=sum(counts), desc="samples")
+        for _, n in _run_jobs(_write_shard, jobs, num_workers):
+            if bar is not None:
+                bar.update(n)
+    if bar is not None:
+        bar.close()
+    used, total = [], 0
+    for c in counts:
+        if total >= num_samples:
+            break
+        used.append(c)
+        total += c
+    return SampleStore(path, used, num_samples)
+
+
+def _run_jobs(fn: Callable, jobs: list, num_workers: int) -> Iterator[Any]:
+    if num_workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield fn(job)
+        return
+    import concurrent.futures as cf  # noqa: PLC0415
+    import multiprocessing as mp  # noqa: PLC0415
+
+    ctx = mp.get_context("spawn")
+    with cf.ProcessPoolExecutor(min(num_workers, len(jobs)), mp_context=ctx) as ex:
+        yield from ex.map(fn, jobs)
 
 
 # ----------------------------------------------------------------------------
@@ -529,9 +838,13 @@ def make_run_data(
     cache_dir: str | None = "",
     process_index: int | None = None,
     process_count: int | None = None,
+    progress: bool = False,
 ) -> RunData:
     """Builds the train/validation streams described by a `train.TrainConfig`.
 
+    * `synthetic` with `train_samples > 0`: `train_samples` distinct samples
+      (several windows per generated episode) written once to an on-disk
+      `SampleStore` by `num_workers` processes and reused by later runs.
     * `synthetic` with `synthetic_pool > 0`: a fixed pool of train-split scenes
       `[HOLDOUT_SIZE, HOLDOUT_SIZE + pool)` is generated once (cached on disk as
       ready samples), then shuffled every epoch; with `synthetic_pool == 0`
@@ -549,12 +862,18 @@ def make_run_data(
       cache_dir: where ready sample tables are cached ('' = ~/.cache/carplan_jax,
         None = no cache).
       process_index, process_count: this host's slice (default: jax's).
+      progress: show a progress bar while a sample store is written.
 
     Returns:
       A `RunData`.
     """
     tc = train_config
-    builder = SampleBuilder(feature_config)
+    # One fixed chunk shape: the store writer (in-process) and the validation
+    # table share a single compilation.
+    builder = _WORKER_BUILDERS.get(feature_config)
+    if builder is None:
+        builder = SampleBuilder(feature_config, fixed_chunk=True)
+        _WORKER_BUILDERS[feature_config] = builder
     workers = max(int(getattr(tc, "num_workers", 1)), 1)
     procs = workers if workers > 1 else 0
     eval_n = tc.eval_size
@@ -562,7 +881,7 @@ def make_run_data(
     if eval_n:  # whole batches only
         eval_n = -(-eval_n // ebs) * ebs
     eval_table: SampleTable | None = None
-    train_table: SampleTable | None = None
+    train_table: SampleTable | SampleStore | None = None
     syn_key = {"synthetic": repr(synthetic_config)}
 
     if tc.data_source == "synthetic":
@@ -571,7 +890,20 @@ def make_run_data(
         def eval_states():
             return generate_states(range(eval_n), synthetic_config, num_workers=procs)
 
-        if pool > 0:
+        num_samples = int(getattr(tc, "train_samples", 0))
+        if num_samples > 0:
+            train_table = write_sample_store(
+                cache_dir,
+                num_samples,
+                feature_config,
+                synthetic_config,
+                windows=int(getattr(tc, "windows_per_scene", 8)),
+                stride=int(getattr(tc, "window_stride", 10)),
+                scenes_per_shard=int(getattr(tc, "scenes_per_shard", 64)),
+                num_workers=workers,
+                progress=progress,
+            )
+        elif pool > 0:
             train_table = _table(
                 "synthetic-train",
                 {**syn_key, "lo": HOLDOUT_SIZE, "n": pool},

@@ -72,6 +72,18 @@ class TrainConfig:
       prefetch: batches prepared ahead on the background thread.
       num_workers: processes generating synthetic scenes (1 = in-process).
       export_policy: write the policy-only params to `workdir/policy` at the end.
+      train_samples: 'synthetic' source: distinct training samples written once
+        to an on-disk sample store (`data.write_sample_store`) and reused by
+        later runs; 0 uses `synthetic_pool` instead.
+      windows_per_scene: samples per generated episode (91-step windows).
+      window_stride: steps between the windows of one episode.
+      scenes_per_shard: generated episodes per store shard.
+      closed_loop_every: steps between closed-loop validations on
+        `synthetic-dev` (0: none); with it the best checkpoint is the one with
+        the highest closed-loop AR[95:75] (ties: lower OR).
+      closed_loop_scenes: `synthetic-dev` scenes of each closed-loop validation.
+      closed_loop_batch_size: scenes per jitted rollout call.
+      closed_loop_agents: 'idm' (reactive) or 'log' (non-reactive) others.
     """
 
     batch_size: int = 32
@@ -94,6 +106,14 @@ class TrainConfig:
     prefetch: int = 4
     num_workers: int = 1
     export_policy: bool = True
+    train_samples: int = 0
+    windows_per_scene: int = 8
+    window_stride: int = 10
+    scenes_per_shard: int = 64
+    closed_loop_every: int = 0
+    closed_loop_scenes: int = 0
+    closed_loop_batch_size: int = 16
+    closed_loop_agents: str = "idm"
 
     def __post_init__(self):
         for name in ("batch_size", "num_steps", "log_every", "keep_last"):
@@ -108,9 +128,22 @@ class TrainConfig:
             "keep_best",
             "eval_size",
             "synthetic_pool",
+            "train_samples",
+            "closed_loop_every",
+            "closed_loop_scenes",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0")
+        for name in (
+            "windows_per_scene",
+            "window_stride",
+            "scenes_per_shard",
+            "closed_loop_batch_size",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1")
+        if self.closed_loop_agents not in ("idm", "log"):
+            raise ValueError("TrainConfig.closed_loop_agents must be 'idm' or 'log'")
         if self.eval_batch_size < 1 or self.prefetch < 1 or self.num_workers < 1:
             raise ValueError(
                 "TrainConfig.eval_batch_size, prefetch and num_workers must be >= 1"

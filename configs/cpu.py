@@ -35,5 +35,15 @@ def get_config() -> _config.ExperimentConfig:
             ref_spacing=3.0,
         ),
         optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=200),
-        train=_config.TrainConfig(batch_size=32, num_steps=5000, log_every=50),
+        # 200,000 distinct samples (8 windows per episode), written once by 2
+        # processes; checkpoints chosen by closed-loop AR on 256 dev scenes.
+        train=_config.TrainConfig(
+            batch_size=32,
+            num_steps=5000,
+            log_every=50,
+            train_samples=200_000,
+            num_workers=2,
+            closed_loop_every=500,
+            closed_loop_scenes=256,
+        ),
     )

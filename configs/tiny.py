@@ -33,5 +33,15 @@ def get_config() -> _config.ExperimentConfig:
             ref_build_length=160.0,
         ),
         optim=_config.OptimConfig(learning_rate=3e-3, warmup_steps=0),
-        train=_config.TrainConfig(batch_size=4, num_steps=10, log_every=1),
+        # A small sample store (~10 generated episodes) and 4 closed-loop dev
+        # scenes: a fresh clone starts training within seconds.
+        train=_config.TrainConfig(
+            batch_size=4,
+            num_steps=10,
+            log_every=1,
+            eval_size=8,
+            train_samples=64,
+            closed_loop_every=10,
+            closed_loop_scenes=4,
+        ),
     )

@@ -146,3 +146,22 @@ def test_open_manager_validates_options(tmp_path):
         checkpointing.open_manager(tmp_path, keep_last=0)
     with pytest.raises(ValueError, match="best_mode"):
         checkpointing.open_manager(tmp_path, best_mode="lowest")
+
+
+def test_resume_in_a_fresh_manager_prints_no_orbax_item_warnings(tmp_path, caplog):
+    state, tx = _state(step=3)
+    with checkpointing.open_manager(tmp_path) as mngr:
+        checkpointing.save(mngr, 3, state, {"name": "t"}, {"step": 3})
+        checkpointing.wait(mngr)
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        # What `train` does on resume: a new manager, config, pre-check, restore.
+        with checkpointing.open_manager(tmp_path) as mngr:
+            step = checkpointing.latest_step(mngr)
+            assert checkpointing.restore_config(mngr, step) == {"name": "t"}
+            restored, _, data_state = checkpointing.restore(mngr, step, abstract)
+    assert data_state == {"step": 3}
+    _assert_tree_equal(restored, state)
+    bad = [r.getMessage() for r in caplog.records if "could not" in r.getMessage()]
+    assert not bad, bad

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pathlib
 import threading
 import time
 
@@ -219,3 +220,82 @@ def test_unreadable_shard_is_a_data_error(tmp_path):
     fc = _config.load_config("tiny").features
     with pytest.raises(data.DataError, match="bad.npz"):
         data.make_run_data(tc, fc, cache_dir=None)
+
+
+# ----------------------------------------------------------------------------
+# The on-disk sample store (several windows per episode, written once).
+
+
+def _tiny_features():
+    from carplan_jax import config
+
+    return config.load_config("tiny").features
+
+
+def test_sample_store_writes_once_reuses_and_extends(tmp_path):
+    fc = _tiny_features()
+    kw = dict(windows=3, stride=10, scenes_per_shard=2, progress=False)
+    store = data.write_sample_store(str(tmp_path), 8, fc, **kw)
+    assert len(store) == 8 and sum(store.counts) >= 8
+    root = pathlib.Path(store.root)
+    shards = sorted(root.glob("shard-*"))
+    assert shards and all((s / "meta.json").exists() for s in shards)
+    stamps = {s.name: (s / "meta.json").stat().st_mtime_ns for s in shards}
+    # Same key: nothing is regenerated.
+    again = data.write_sample_store(str(tmp_path), 8, fc, **kw)
+    assert again.root == store.root and again.counts == store.counts
+    assert {s.name: (s / "meta.json").stat().st_mtime_ns for s in shards} == stamps
+    # A larger target keeps the shards and adds new ones.
+    more = data.write_sample_store(str(tmp_path), sum(store.counts) + 1, fc, **kw)
+    assert more.counts[: len(store.counts)] == store.counts
+    assert len(more.counts) > len(store.counts)
+    # Another window setting is another store.
+    other = data.write_sample_store(str(tmp_path), 4, fc, **{**kw, "stride": 20})
+    assert other.root != store.root
+
+
+def test_sample_store_samples_equal_the_direct_build(tmp_path):
+    from waymax_lite import synthetic
+
+    fc = _tiny_features()
+    store = data.write_sample_store(
+        str(tmp_path), 5, fc, windows=3, stride=10, scenes_per_shard=2, progress=False
+    )
+    flats = []
+    for i in range(data.HOLDOUT_SIZE, data.HOLDOUT_SIZE + 2):
+        flats += [
+            f
+            for f, _ in synthetic.generate_windows(
+                data.TRAIN_SPLIT, i, synthetic.SyntheticConfig(), 3, 10
+            )
+        ]
+    direct = data.SampleBuilder(fc)([synthetic.state_from_flat(f) for f in flats])
+    n = min(len(flats), len(store))
+    got = store.take(np.arange(n)[::-1])
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(direct), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:n][::-1])
+    # Windows of one episode are distinct samples (another current state).
+    av = np.asarray(direct.targets.av_future[:, 10, :2])
+    assert len({tuple(np.round(r, 3)) for r in av}) == len(av)
+    with pytest.raises(data.DataError, match="out of range"):
+        store.take(np.array([len(store)]))
+
+
+@pytest.mark.slow
+def test_two_writer_processes_give_the_same_store(tmp_path):
+    fc = _tiny_features()
+    kw = dict(windows=2, stride=10, scenes_per_shard=1, progress=False)
+    one = data.write_sample_store(str(tmp_path / "a"), 6, fc, num_workers=1, **kw)
+    two = data.write_sample_store(str(tmp_path / "b"), 6, fc, num_workers=2, **kw)
+    assert one.counts == two.counts
+    idx = np.arange(len(one))
+    for a, b in zip(
+        jax.tree.leaves(one.take(idx)), jax.tree.leaves(two.take(idx)), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_training_never_reads_the_held_out_splits():
+    for split in ("synthetic-val", "synthetic-test", "synthetic-dev"):
+        with pytest.raises(data.DataError, match="never"):
+            data.generate_states([0], split=split)

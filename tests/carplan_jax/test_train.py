@@ -486,6 +486,8 @@ def _safe_log(path: pathlib.Path) -> list[dict]:
 
 _TINY_SET = [
     # A pool as large as the batch, unshuffled: every step sees the same batch.
+    "train.train_samples=0",
+    "train.closed_loop_every=0",
     "train.synthetic_pool=4",
     "train.shuffle=false",
     "train.batch_size=4",
