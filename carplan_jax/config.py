@@ -50,6 +50,8 @@ class FeatureConfig:
       lane_start_radius: the AV "is on" lanes within this distance [m].
       lane_start_heading: ... and heading difference [rad].
       include_bike_lanes: bike lanes (type 3) join the lane graph.
+      num_edge_points: road-edge samples nearest the logged AV path kept in
+        the targets for the drivable-area loss.
     """
 
     num_agents: int = 48
@@ -74,9 +76,11 @@ class FeatureConfig:
     lane_start_radius: float = 3.0
     lane_start_heading: float = 1.0
     include_bike_lanes: bool = False
+    num_edge_points: int = 512
 
     def __post_init__(self):
         for name in (
+            "num_edge_points",
             "num_agents",
             "num_history",
             "num_future",
@@ -131,6 +135,9 @@ class ModelConfig:
       norm_topk: renormalise the top-K router weights to sum to 1.
       use_aux_prediction: train PLUTO's auxiliary agent-prediction head.
       disp_scale: DispHead regresses displacement / disp_scale [m].
+      route_embedding: add an on-route embedding to lane map tokens and to the
+        reference lines (False only for checkpoints trained without it).
+      router_norm: LayerNorm on the router features before the gate.
     """
 
     dim: int = 128
@@ -157,6 +164,8 @@ class ModelConfig:
     norm_topk: bool = True
     use_aux_prediction: bool = False
     disp_scale: float = 1.0
+    route_embedding: bool = False
+    router_norm: bool = False
 
     def __post_init__(self):
         for name in (
@@ -229,6 +238,9 @@ class LossConfig:
         summed; CarPLAN's code: 0.001 x 2).
       w_pred: auxiliary agent prediction (used when model.use_aux_prediction).
       smooth_l1_beta: transition point of every smooth-L1.
+      z_alpha: coefficient of the ST-MoE router z-loss (per MoE layer, summed).
+      w_drivable: PLUTO's drivable-area cost on the target mode (0 = off).
+      drivable_all_modes: apply the drivable-area cost to every valid mode.
     """
 
     w_reg: float = 1.0
@@ -238,6 +250,40 @@ class LossConfig:
     bal_alpha: float = 0.002
     w_pred: float = 1.0
     smooth_l1_beta: float = 1.0
+    z_alpha: float = 0.001
+    w_drivable: float = 1.0
+    drivable_all_modes: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+    """State-perturbation augmentation (PLUTO / PlanTF; `carplan_jax.augment`).
+
+    Attributes:
+      perturb_prob: probability to perturb a training sample's AV state.
+      max_x, max_y: position bounds along / across the AV heading [m].
+      max_yaw: heading bound [rad].
+      max_speed, max_accel, max_yaw_rate: bounds of the v [m/s], a [m/s^2]
+        and yaw-rate [rad/s] offsets of the AV state input.
+      min_speed: samples slower than this are never perturbed [m/s].
+      blend_horizon: the re-fitted target rejoins the log after this [s].
+    """
+
+    perturb_prob: float = 0.0
+    max_x: float = 1.0
+    max_y: float = 0.75
+    max_yaw: float = 0.35
+    max_speed: float = 1.0
+    max_accel: float = 0.5
+    max_yaw_rate: float = 0.1
+    min_speed: float = 1.0
+    blend_horizon: float = 3.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.perturb_prob <= 1.0:
+            raise ValueError("AugmentConfig.perturb_prob must be in [0, 1]")
+        if self.blend_horizon <= 0:
+            raise ValueError("AugmentConfig.blend_horizon must be > 0")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -294,6 +340,7 @@ class ExperimentConfig:
     model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
     features: FeatureConfig = dataclasses.field(default_factory=FeatureConfig)
     loss: LossConfig = dataclasses.field(default_factory=LossConfig)
+    augment: AugmentConfig = dataclasses.field(default_factory=AugmentConfig)
     optim: OptimConfig = dataclasses.field(default_factory=OptimConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
 

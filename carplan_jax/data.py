@@ -795,21 +795,9 @@ def _structure_like(builder: SampleBuilder) -> Any:
 
 
 def _dummy_targets(fc: Any) -> Any:
-    from carplan_jax import types  # noqa: PLC0415
+    from carplan_jax import features as _features  # noqa: PLC0415
 
-    t, na, m, r = fc.num_future, fc.num_agents, fc.num_polylines, fc.num_ref_lines
-    z = np.zeros
-    return types.Targets(
-        av_future=z((t, 5)),
-        av_future_valid=z((t,), bool),
-        agent_future=z((na, t, 5)),
-        agent_future_valid=z((na, t), bool),
-        disp_agent=z((na, t, 2)),
-        disp_agent_valid=z((na, t), bool),
-        disp_map=z((m, t, 2)),
-        disp_map_valid=z((m, t), bool),
-        ref_projection=z((r, 2)),
-    )
+    return _features.dummy_targets(fc)
 
 
 @dataclasses.dataclass

@@ -26,6 +26,7 @@ from carplan_jax.config import FeatureConfig
 from waymax_lite import datatypes, geometry
 
 _BIG = 1e9
+_ON_ROUTE_DIST = 1.5  # [m] a lane piece on the route line (lanes ~3.5 m apart)
 
 # WOMD roadgraph type -> map class (-1: dropped).
 _MAP_CLASS = np.full((32,), -1, np.int32)
@@ -202,8 +203,33 @@ def _av_pose(traj: datatypes.Trajectory, sdc: jax.Array, t: jax.Array):
     return xy, traj.yaw[sdc, t]
 
 
+def _projection_index(xy: jax.Array, valid: jax.Array, window: int) -> jax.Array:
+    """Index of the stored point the AV (origin, heading +x) projects onto.
+
+    Not the globally nearest point: on a route that loops (a roundabout lap, a
+    U-turn) a later part of the line can pass closer than the part the AV is on.
+    The projection is the nearest point within `window` points after the FIRST
+    point that is near (<= 15 m) and heads the AV's way (within 75 degrees);
+    stored lines start behind the AV, so the first such point is where it is.
+    Falls back to the globally nearest valid point when no point qualifies.
+    """
+    n = xy.shape[0]
+    d2 = jnp.where(valid, jnp.sum(xy**2, -1), _BIG)
+    seg = jnp.concatenate([xy[1:] - xy[:-1], xy[-1:] - xy[-2:-1]], 0)
+    seg_ok = jnp.concatenate([valid[1:] & valid[:-1], valid[-1:] & valid[-2:-1]])
+    seg_len = jnp.linalg.norm(seg, axis=-1)
+    cos_h = seg[:, 0] / jnp.maximum(seg_len, 1e-6)
+    heads_ok = seg_ok & (seg_len > 1e-6) & (cos_h >= np.cos(np.deg2rad(75.0)))
+    near = valid & heads_ok & (d2 <= 15.0**2)
+    first = jnp.argmax(near)
+    idx = jnp.arange(n)
+    in_window = (idx >= first) & (idx < first + window)
+    local = jnp.argmin(jnp.where(in_window, d2, _BIG))
+    return jnp.where(near.any(), local, jnp.argmin(d2))
+
+
 def _resample_line(
-    xy: jax.Array, valid: jax.Array, num: int, spacing: float
+    xy: jax.Array, valid: jax.Array, num: int, spacing: float, window: int = 40
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Resamples one AV-frame polyline from the AV's projection onward.
 
@@ -212,14 +238,14 @@ def _resample_line(
       valid: `(Q0,)` bool.
       num: output points Q.
       spacing: output spacing [m].
+      window: stored points searched for the projection (`_projection_index`).
 
     Returns:
       points `(Q, 2)`, vectors `(Q, 2)`, valid `(Q,)`, offset `()` = distance
       from the AV (origin) to the line.
     """
     arc = geometry.polyline_arc_length(xy, valid)
-    d2 = jnp.where(valid, jnp.sum(xy**2, -1), _BIG)
-    i0 = jnp.argmin(d2)
+    i0 = _projection_index(xy, valid, window)
     n = xy.shape[0]
     i1 = jnp.minimum(i0 + 1, n - 1)
     seg = xy[i1] - xy[i0]
@@ -250,11 +276,10 @@ def _resample_line(
 
 def _select_reference_lines(
     reference_lines: datatypes.Paths,
-    origin: jax.Array,
-    yaw: jax.Array,
+    xy: jax.Array,
     config: FeatureConfig,
 ):
-    xy = geometry.to_frame(reference_lines.xy, origin, yaw)  # (P0, Q0, 2)
+    """Crops and orders the stored lines; `xy (P0, Q0, 2)` = their AV-frame points."""
     pts, vec, valid, offset = jax.vmap(
         lambda a, b: _resample_line(a, b, config.ref_points, config.ref_spacing)
     )(xy, reference_lines.valid)
@@ -280,6 +305,37 @@ def _select_reference_lines(
         valid[keep] & keep_ok[:, None],
         on_route[keep] & keep_ok,
     )
+
+
+def _pieces_on_route(
+    center: jax.Array,
+    is_lane: jax.Array,
+    reference_lines: datatypes.Paths,
+    stored_xy: jax.Array,
+) -> jax.Array:
+    """`(M,)` lane pieces whose middle lies on an on-route reference line.
+
+    On = within `_ON_ROUTE_DIST` of a point of an on-route stored line with a
+    heading within 45 degrees (so the opposite lane of a two-way road and the
+    crossing lanes of a junction are not on the route).
+
+    Args:
+      center: `(M, 3)` AV-frame (x, y, heading) of the pieces' middle points.
+      is_lane: `(M,)` bool, valid lane-centre pieces.
+      reference_lines: `(P0, Q0)` stored lines (their `on_route` flags).
+      stored_xy: `(P0, Q0, 2)` the same lines in the AV frame.
+    """
+    route = reference_lines.valid & reference_lines.on_route  # (P0, Q0)
+    seg = jnp.concatenate(
+        [stored_xy[:, 1:] - stored_xy[:, :-1], stored_xy[:, -1:] - stored_xy[:, -2:-1]],
+        1,
+    )
+    pts = stored_xy.reshape(-1, 2)
+    head = jnp.arctan2(seg[..., 1], seg[..., 0]).reshape(-1)
+    d2 = jnp.sum((center[:, None, :2] - pts[None]) ** 2, -1)  # (M, P0 * Q0)
+    dh = jnp.abs(geometry.wrap_angle(center[:, None, 2] - head[None]))
+    hit = route.reshape(-1)[None] & (d2 <= _ON_ROUTE_DIST**2) & (dh <= np.pi / 4)
+    return is_lane & hit.any(-1)
 
 
 def build_features(
@@ -389,8 +445,12 @@ def build_features(
     first = jnp.argmax(match, -1)
     map_tl = jnp.where(has_tl & msel_ok, tl_cls[first], types.TL_NONE)
 
+    stored_xy = geometry.to_frame(reference_lines.xy, origin, yaw0)  # (P0, Q0, 2)
     ref_pos, ref_vec, ref_valid, ref_on_route = _select_reference_lines(
-        reference_lines, origin, yaw0, config
+        reference_lines, stored_xy, config
+    )
+    map_on_route = _pieces_on_route(
+        map_center, (m_cls == types.MAP_LANE) & msel_ok, reference_lines, stored_xy
     )
     return types.Features(
         av_state=av_state,
@@ -407,6 +467,7 @@ def build_features(
         map_type=m_cls.astype(jnp.int32),
         map_center=map_center,
         map_tl=map_tl.astype(jnp.int32),
+        map_on_route=map_on_route,
         ref_pos=ref_pos,
         ref_vec=ref_vec,
         ref_valid=ref_valid,
@@ -464,17 +525,14 @@ def build_targets(
     disp_map = features.map_center[:, None, :2] - av_future[None, :, :2]
     disp_map_valid = features.map_mask[:, None] & av_valid[None]
 
-    # Projection of the last valid AV future point on each reference line.
-    last = jnp.max(jnp.where(av_valid, jnp.arange(num_t), -1))
-    goal = av_future[jnp.maximum(last, 0), :2]
-    d2 = jnp.where(
-        features.ref_valid, jnp.sum((features.ref_pos - goal) ** 2, -1), _BIG
+    edges = _road_edges_near_path(
+        state,
+        av_xy=jnp.concatenate([jnp.zeros((1, 2)), av_future[:, :2]], 0),
+        av_valid=jnp.concatenate([jnp.ones((1,), bool), av_valid]),
+        origin=origin,
+        yaw=yaw0,
+        config=config,
     )
-    j = jnp.argmin(d2, -1)
-    s = j.astype(jnp.float32) * config.ref_spacing
-    d = jnp.sqrt(jnp.min(d2, -1))
-    ok = features.ref_mask & (last >= 0)
-    ref_projection = jnp.where(ok[:, None], jnp.stack([s, d], -1), _BIG)
     return types.Targets(
         av_future=av_future,
         av_future_valid=av_valid,
@@ -484,8 +542,91 @@ def build_targets(
         disp_agent_valid=disp_agent_valid,
         disp_map=jnp.where(disp_map_valid[..., None], disp_map, 0.0),
         disp_map_valid=disp_map_valid,
-        ref_projection=ref_projection,
+        ref_projection=ref_projection(features, av_future, av_valid, config),
+        **edges,
     )
+
+
+def ref_projection(
+    features: types.Features,
+    av_future: jax.Array,
+    av_future_valid: jax.Array,
+    config: FeatureConfig,
+) -> jax.Array:
+    """`(R, 2)` (s, d) of the last valid AV future point on each reference line.
+
+    s = arc length along the line of its nearest point, d = the distance to it;
+    `_BIG` for invalid lines or without a valid future (PLUTO's target rule).
+    """
+    num_t = av_future.shape[-2]
+    last = jnp.max(jnp.where(av_future_valid, jnp.arange(num_t), -1))
+    goal = av_future[jnp.maximum(last, 0), :2]
+    d2 = jnp.where(
+        features.ref_valid, jnp.sum((features.ref_pos - goal) ** 2, -1), _BIG
+    )
+    j = jnp.argmin(d2, -1)
+    s = j.astype(jnp.float32) * config.ref_spacing
+    d = jnp.sqrt(jnp.min(d2, -1))
+    ok = features.ref_mask & (last >= 0)
+    return jnp.where(ok[:, None], jnp.stack([s, d], -1), _BIG)
+
+
+def _road_edges_near_path(
+    state: datatypes.SimulatorState,
+    *,
+    av_xy: jax.Array,
+    av_valid: jax.Array,
+    origin: jax.Array,
+    yaw: jax.Array,
+    config: FeatureConfig,
+) -> dict[str, jax.Array]:
+    """The `num_edge_points` road-edge samples nearest the AV's logged path.
+
+    The drivable-area loss (`carplan_jax.drivable`) measures plans against them,
+    with the offroad metric's side rule: the edge direction and, at a polyline's
+    corner, the previous sample's direction (`edge_dir_prev`, 0 when the previous
+    array entry belongs to another polyline). A polyline's last sample takes the
+    direction of its last segment (the metric gives it none).
+
+    Args:
+      state: the unbatched state.
+      av_xy: `(T', 2)` AV-frame path points (current + future); `av_valid (T',)`.
+      origin, yaw: the AV pose (global).
+      config: feature caps.
+
+    Returns:
+      Targets fields `edge_xy`, `edge_dir`, `edge_dir_prev` `(E, 2)` (AV frame)
+      and `edge_valid (E,)`.
+    """
+    rg = state.roadgraph_points
+    is_edge = rg.valid & ((rg.types == 15) | (rg.types == 16))
+    xy = geometry.to_frame(rg.xy, origin, yaw)  # (Rg, 2)
+    d2 = jnp.sum((xy[:, None] - av_xy[None, ::4]) ** 2, -1)  # (Rg, T'/4)
+    d2 = jnp.where(av_valid[None, ::4], d2, _BIG).min(-1)
+    d2 = jnp.where(is_edge, d2, _BIG)
+    num_e = config.num_edge_points
+    if d2.shape[0] < num_e:
+        d2 = jnp.concatenate([d2, jnp.full((num_e - d2.shape[0],), _BIG)])
+    _, sel = jax.lax.top_k(-d2, num_e)
+    sel = jnp.sort(sel)  # roadgraph order: independent of distance ties
+    ok = d2[sel] < _BIG
+    sel = jnp.clip(sel, 0, rg.num_points - 1)
+    prev = jnp.maximum(sel - 1, 0)
+    same = (rg.ids[prev] == rg.ids[sel]) & (sel > 0)
+    dirs = geometry.rotate(rg.dir_xy, -yaw)
+    m = ok[:, None]
+    d_prev = jnp.where(m & same[:, None], dirs[prev], 0.0)
+    # A polyline's last sample has no direction (the metric scores it 0 = on the
+    # edge, which as a cost would charge a full circle radius on either side):
+    # use the previous segment's.
+    d_sel = dirs[sel]
+    d_sel = jnp.where(jnp.sum(d_sel**2, -1, keepdims=True) > 1e-12, d_sel, d_prev)
+    return {
+        "edge_xy": jnp.where(m, xy[sel], 0.0),
+        "edge_dir": jnp.where(m, d_sel, 0.0),
+        "edge_dir_prev": d_prev,
+        "edge_valid": ok,
+    }
 
 
 def build_batch_item(
@@ -500,6 +641,28 @@ def build_batch_item(
     return types.Batch(
         features=feats,
         targets=build_targets(state, reference_lines, config, t=t, features=feats),
+    )
+
+
+def dummy_targets(config: FeatureConfig) -> types.Targets:
+    """All-invalid targets of the configured shapes (numpy)."""
+    t, na, m = config.num_future, config.num_agents, config.num_polylines
+    r, e = config.num_ref_lines, config.num_edge_points
+    z = np.zeros
+    return types.Targets(
+        av_future=z((t, 5), np.float32),
+        av_future_valid=z((t,), bool),
+        agent_future=z((na, t, 5), np.float32),
+        agent_future_valid=z((na, t), bool),
+        disp_agent=z((na, t, 2), np.float32),
+        disp_agent_valid=z((na, t), bool),
+        disp_map=z((m, t, 2), np.float32),
+        disp_map_valid=z((m, t), bool),
+        ref_projection=z((r, 2), np.float32),
+        edge_xy=z((e, 2), np.float32),
+        edge_dir=z((e, 2), np.float32),
+        edge_dir_prev=z((e, 2), np.float32),
+        edge_valid=z((e,), bool),
     )
 
 
@@ -530,6 +693,7 @@ def dummy_features(config: FeatureConfig) -> types.Features:
         map_type=i(m),
         map_center=f(m, 3),
         map_tl=i(m),
+        map_on_route=b(m),
         ref_pos=f(r, q, 2),
         ref_vec=f(r, q, 2),
         ref_valid=b(r, q),

@@ -4,7 +4,13 @@
           + w_ref_free L_ref_free                 (fallback head, PLUTO)
           + w_disp L_disp                         (DPE, if model.use_dpe)
           + L_bal                                 (alpha * sum over MoE layers)
+          + L_z                                   (z_alpha * sum over MoE layers)
           + w_pred L_pred                         (if model.use_aux_prediction)
+          + w_drivable L_drivable                 (PLUTO's drivable-area cost)
+
+L_drivable is PLUTO's L_col (`carplan_jax.drivable`) on the target mode (or on
+every valid mode with `loss.drivable_all_modes`), for samples whose AV currently
+stands on the drivable area. L_z is ST-MoE's router z-loss.
 
 Target mode (PLUTO, carplan.md §4.1): r* = the valid reference line closest to
 the last valid logged AV future point; k* = clip(floor(s / bin), 0, K-1) with s
@@ -20,6 +26,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from carplan_jax import drivable as _drivable
 from carplan_jax import policy as _policy
 from carplan_jax import types
 from carplan_jax.config import ExperimentConfig
@@ -131,6 +138,27 @@ def compute_loss(
             mc.num_routed_active,
         )
     l_bal = lc.bal_alpha * l_bal
+    l_z = zero
+    for layer in range(mc.num_moe_layers):
+        l_z = l_z + moe.router_z_loss(ex.router_logits[:, layer], out.mode_valid)
+    l_z = lc.z_alpha * l_z
+
+    l_drivable = zero
+    if lc.w_drivable > 0:
+        edges = (tg.edge_xy, tg.edge_dir, tg.edge_dir_prev, tg.edge_valid)
+        sd0 = _drivable.signed_distance(jnp.zeros_like(tg.edge_xy[:, :1]), *edges)
+        on_road = sd0[:, 0] < 0  # (B,)
+        if lc.drivable_all_modes:
+            trajs = ex.traj_raw  # (B, R, K, T, 6)
+            steps = (
+                fut_valid[:, None, None]
+                & out.mode_valid[..., None]
+                & on_road[:, None, None, None]
+            )
+            e = tuple(x[:, None, None] for x in edges)
+        else:
+            trajs, steps, e = pred, reg_mask & on_road[:, None], edges
+        l_drivable = _drivable.drivable_loss(trajs, steps, *e)
 
     l_pred = zero
     if mc.use_aux_prediction:
@@ -149,7 +177,9 @@ def compute_loss(
         + lc.w_ref_free * l_ref_free
         + lc.w_disp * l_disp
         + l_bal
+        + l_z
         + lc.w_pred * l_pred
+        + lc.w_drivable * l_drivable
     )
     chosen = _policy.select(out)
     err = jnp.linalg.norm(chosen[..., :2] - tg.av_future[..., :2], axis=-1)
@@ -161,9 +191,38 @@ def compute_loss(
         "ref_free": l_ref_free,
         "disp": l_disp,
         "bal": l_bal,
+        "z": l_z,
         "pred": l_pred,
+        "drivable": l_drivable,
         "plan_ade": _masked_mean(err, fut_valid),
         "mode_acc": _masked_mean((best == label).astype(jnp.float32), has),
         "has_reference": has.mean(),
+        **routing_stats(out, mc.num_routed_active),
     }
     return total, metrics
+
+
+def routing_stats(out: types.PlannerOutput, top_k: int) -> dict[str, jax.Array]:
+    """Health of the MoE routing over valid queries, pooled over layers.
+
+    Returns `router_entropy` (mean entropy of the softmax scores, nats; log E
+    when uniform, 0 when collapsed) and `topk_second_weight` (mean renormalised
+    weight of the second-ranked expert; 0 when top-2 is in effect top-1). Both
+    are 0 without MoE layers or with top-1.
+    """
+    probs = out.router_probs  # (B, L, R, K, E)
+    if probs.shape[-4] == 0:
+        z = jnp.zeros((), jnp.float32)
+        return {"router_entropy": z, "topk_second_weight": z}
+    valid = jnp.broadcast_to(out.mode_valid[:, None], probs.shape[:-1])
+    ent = -jnp.sum(probs * jnp.log(jnp.maximum(probs, 1e-12)), -1)
+    top = jax.lax.top_k(probs, max(top_k, 1))[0]
+    second = (
+        top[..., 1] / jnp.maximum(top.sum(-1), 1e-9)
+        if top_k >= 2
+        else jnp.zeros_like(ent)
+    )
+    return {
+        "router_entropy": _masked_mean(ent, valid),
+        "topk_second_weight": _masked_mean(second, valid),
+    }

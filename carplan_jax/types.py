@@ -52,6 +52,7 @@ class Features:
       map_type: `(M,)` int32 `MAP_*`.
       map_center: `(M, 3)` (x, y, heading) of the piece's middle point.
       map_tl: `(M,)` int32 `TL_*` traffic-light state of lane pieces.
+      map_on_route: `(M,)` bool, lane pieces along an on-route reference line.
       ref_pos: `(R, Q, 2)` reference-line points starting at the AV's projection.
       ref_vec: `(R, Q, 2)` segment vectors.
       ref_valid: `(R, Q)` bool.
@@ -72,6 +73,7 @@ class Features:
     map_type: jax.Array  # [..., M] int32
     map_center: jax.Array  # [..., M, 3]
     map_tl: jax.Array  # [..., M] int32
+    map_on_route: jax.Array  # [..., M] bool
     ref_pos: jax.Array  # [..., R, Q, 2]
     ref_vec: jax.Array  # [..., R, Q, 2]
     ref_valid: jax.Array  # [..., R, Q] bool
@@ -112,6 +114,11 @@ class Targets:
       disp_map_valid: `(M, T)` bool (piece and AV valid).
       ref_projection: `(R, 2)` (s, d): arc length along the line and unsigned
         distance to it of the last valid AV future point (PLUTO's target rule).
+      edge_xy: `(E, 2)` road-edge samples nearest the logged AV path.
+      edge_dir: `(E, 2)` their unit directions (drivable side on the left).
+      edge_dir_prev: `(E, 2)` the previous sample's direction on the same
+        polyline (0 if none), for the offroad side rule at corners.
+      edge_valid: `(E,)` bool.
     """
 
     av_future: jax.Array  # [..., T, 5]
@@ -123,6 +130,10 @@ class Targets:
     disp_map: jax.Array  # [..., M, T, 2]
     disp_map_valid: jax.Array  # [..., M, T] bool
     ref_projection: jax.Array  # [..., R, 2]
+    edge_xy: jax.Array  # [..., E, 2]
+    edge_dir: jax.Array  # [..., E, 2]
+    edge_dir_prev: jax.Array  # [..., E, 2]
+    edge_valid: jax.Array  # [..., E] bool
 
 
 @struct.dataclass
@@ -165,9 +176,11 @@ class TrainExtras:
       scene_mask: `(1 + N_a + M,)` bool.
       traj_raw: `(R, K, T, 6)` (x, y, cos, sin, vel_x, vel_y) candidates.
       ref_free_raw: `(T, 6)` the same for the fallback trajectory.
+      router_logits: `(L, R, K, E)` gate logits of each MoE layer (z-loss).
     """
 
     scene: jax.Array
     scene_mask: jax.Array
     traj_raw: jax.Array
     ref_free_raw: jax.Array
+    router_logits: jax.Array

@@ -2,7 +2,8 @@
 
 Same architecture as `paper` (DPE + CMD with a scene-aware router), narrower and
 shallower, with fewer tokens: D = 64, 2 encoder + 3 decoder layers, 8 routed
-experts top-2 plus 1 shared, 16 agents, 48 map pieces, 3 reference lines.
+experts top-2 plus 1 shared, 16 agents, 64 map pieces of 20 points (they reach
+about 80 m along the route, the length of an 8 s plan), 3 reference lines.
 """
 
 from carplan_jax import config as _config
@@ -22,18 +23,23 @@ def get_config() -> _config.ExperimentConfig:
             top_k=2,
             num_shared_experts=1,
             expert_hidden=64,
+            use_aux_prediction=True,
+            route_embedding=True,
+            router_norm=True,
             dense_swiglu_hidden=128,
             drop_path=0.1,
         ),
         features=_config.FeatureConfig(
             num_agents=16,
-            num_polylines=48,
-            points_per_polyline=10,
+            num_polylines=64,
+            points_per_polyline=20,
             max_map_pieces=1024,
+            num_edge_points=256,
             num_ref_lines=3,
             ref_points=40,
             ref_spacing=3.0,
         ),
+        augment=_config.AugmentConfig(perturb_prob=0.5),
         optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=200),
         # 200,000 distinct samples (8 windows per episode), written once by 2
         # processes; checkpoints chosen by closed-loop AR on 256 dev scenes.

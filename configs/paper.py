@@ -6,9 +6,12 @@ from carplan_jax import config as _config
 def get_config() -> _config.ExperimentConfig:
     return _config.ExperimentConfig(
         name="paper",
-        model=_config.ModelConfig(),
+        model=_config.ModelConfig(
+            use_aux_prediction=True, route_embedding=True, router_norm=True
+        ),
         features=_config.FeatureConfig(),
         loss=_config.LossConfig(),
         optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=3000),
+        augment=_config.AugmentConfig(perturb_prob=0.5),
         train=_config.TrainConfig(batch_size=128, num_steps=200_000),
     )

@@ -18,6 +18,9 @@ def get_config() -> _config.ExperimentConfig:
             top_k=2,
             num_shared_experts=1,
             expert_hidden=8,
+            use_aux_prediction=True,
+            route_embedding=True,
+            router_norm=True,
             dense_swiglu_hidden=16,
         ),
         features=_config.FeatureConfig(
@@ -31,7 +34,9 @@ def get_config() -> _config.ExperimentConfig:
             stored_ref_lines=4,
             stored_ref_points=200,
             ref_build_length=160.0,
+            num_edge_points=32,
         ),
+        augment=_config.AugmentConfig(perturb_prob=0.5),
         optim=_config.OptimConfig(learning_rate=3e-3, warmup_steps=0),
         # A small sample store (~10 generated episodes) and 4 closed-loop dev
         # scenes: a fresh clone starts training within seconds.

@@ -39,10 +39,11 @@ class CarPlanNet(nn.Module):
         scene, scene_mask = _encoder.SceneEncoder(cfg, name="encoder")(
             features, deterministic
         )
-        traj_raw, logits, probs, sel = _decoder.Decoder(cfg, name="decoder")(
+        traj_raw, logits, probs, sel, gates = _decoder.Decoder(cfg, name="decoder")(
             features.ref_pos,
             features.ref_vec,
             features.ref_valid,
+            features.ref_on_route,
             scene,
             scene_mask,
             deterministic,
@@ -66,5 +67,6 @@ class CarPlanNet(nn.Module):
             scene_mask=scene_mask,
             traj_raw=traj_raw,
             ref_free_raw=ref_free_raw,
+            router_logits=gates,
         )
         return out, extras

@@ -18,13 +18,15 @@ from carplan_jax.model import layers, moe
 
 
 class RefLineEncoder(nn.Module):
-    """`(R, Q, 2)` reference lines -> `(R, D)` (PointNet + Fourier of the start)."""
+    """`(R, Q, 2)` reference lines -> `(R, D)` (PointNet + Fourier of the start,
+    + an on-route embedding when `route_embedding`)."""
 
     dim: int
     fourier_bands: int
+    route_embedding: bool = False
 
     @nn.compact
-    def __call__(self, pos, vec, valid):
+    def __call__(self, pos, vec, valid, on_route):
         c, s = _encoder._cos_sin(vec)
         start = pos[..., :1, :]
         x = jnp.concatenate([pos - start, vec, c[..., None], s[..., None]], -1)
@@ -33,6 +35,10 @@ class RefLineEncoder(nn.Module):
         head0 = jnp.arctan2(s[..., 0], c[..., 0])
         pose0 = jnp.concatenate([pos[..., 0, :], head0[..., None]], -1)
         r = r + layers.FourierEmbedding(self.dim, self.fourier_bands, name="pos")(pose0)
+        if self.route_embedding:
+            r = r + nn.Embed(
+                2, self.dim, embedding_init=layers.embed_init, name="route"
+            )(on_route.astype(jnp.int32))
         return jnp.where(valid.any(-1, keepdims=True), r, 0.0)
 
 
@@ -131,7 +137,8 @@ class MoELayer(nn.Module):
     u = RouterBlock(q_in) (scene-aware: its own PLUTO layer, SA + CA to the scene,
     paper eq. 1) or u = h (plain MLP gate); F_sa = shared(h) + top-K routed(h).
 
-    Returns (q_out, probs `(R, K, E)`, selected `(R, K, E)`).
+    Returns (q_out, probs `(R, K, E)`, selected `(R, K, E)`, gate logits
+    `(R, K, E)`).
     """
 
     config: ModelConfig
@@ -149,17 +156,19 @@ class MoELayer(nn.Module):
             )
         else:
             u = h
-        y, probs, selected = moe.MoEFFN(
+        y, probs, selected, logits = moe.MoEFFN(
             cfg.dim,
             cfg.num_experts,
             cfg.num_routed_active,
             cfg.num_shared_experts,
             cfg.expert_hidden,
             cfg.norm_topk,
+            cfg.router_norm,
+            return_logits=True,
             name="moe",
         )(h, u)
         out = x + nn.Dropout(cfg.dropout, deterministic=deterministic)(y)
-        return out, probs, selected
+        return out, probs, selected, logits
 
 
 class TrajectoryHead(nn.Module):
@@ -184,18 +193,28 @@ class TrajectoryHead(nn.Module):
 
 class Decoder(nn.Module):
     """Reference lines + scene -> (traj `(R, K, T, 6)`, logits `(R, K)`,
-    router probs `(L, R, K, E)`, selected `(L, R, K, E)`)."""
+    router probs `(L, R, K, E)`, selected `(L, R, K, E)`, gate logits
+    `(L, R, K, E)`)."""
 
     config: ModelConfig
 
     @nn.compact
-    def __call__(self, ref_pos, ref_vec, ref_valid, scene, scene_mask, deterministic):
+    def __call__(
+        self,
+        ref_pos,
+        ref_vec,
+        ref_valid,
+        ref_on_route,
+        scene,
+        scene_mask,
+        deterministic,
+    ):
         cfg = self.config
         d, k = cfg.dim, cfg.num_modes
         ref_mask = ref_valid.any(-1)
-        r = RefLineEncoder(d, cfg.fourier_bands, name="ref_encoder")(
-            ref_pos, ref_vec, ref_valid
-        )  # (R, D)
+        r = RefLineEncoder(
+            d, cfg.fourier_bands, cfg.route_embedding, name="ref_encoder"
+        )(ref_pos, ref_vec, ref_valid, ref_on_route)  # (R, D)
         m_emb = self.param("m_emb", nn.initializers.normal(0.01), (k, d))
         m_pos = self.param("m_pos", nn.initializers.normal(0.01), (k, d))
         n_r = r.shape[-2]
@@ -203,7 +222,7 @@ class Decoder(nn.Module):
         mk = jnp.broadcast_to(m_emb, r.shape[:-2] + (n_r, k, d))
         q = layers.Dense(d, name="query")(jnp.concatenate([rk, mk], -1))
         q = jnp.where(ref_mask[..., None, None], q, 0.0)
-        all_probs, all_sel = [], []
+        all_probs, all_sel, all_logits = [], [], []
         for i in range(cfg.decoder_layers):
             args = (q, scene, scene_mask, ref_mask, m_pos, deterministic)
             if not cfg.use_sse:
@@ -211,16 +230,19 @@ class Decoder(nn.Module):
             elif i == 0:
                 q = DenseSwiGLULayer(cfg, name=f"layer{i}")(*args)
             else:
-                q, probs, sel = MoELayer(cfg, name=f"layer{i}")(*args)
+                q, probs, sel, gate = MoELayer(cfg, name=f"layer{i}")(*args)
                 all_probs.append(probs)
                 all_sel.append(sel)
+                all_logits.append(gate)
         q = jnp.where(ref_mask[..., None, None], q, 0.0)
         traj, logits = TrajectoryHead(d, cfg.num_future, name="head")(q)
         e = cfg.num_experts
         if all_probs:
             probs = jnp.stack(all_probs, -4)
             sel = jnp.stack(all_sel, -4)
+            gates = jnp.stack(all_logits, -4)
         else:
             probs = jnp.zeros(q.shape[:-3] + (0, n_r, k, e))
             sel = jnp.zeros(q.shape[:-3] + (0, n_r, k, e), bool)
-        return traj, logits, probs, sel
+            gates = probs
+        return traj, logits, probs, sel, gates

@@ -146,6 +146,10 @@ class SceneEncoder(nn.Module):
         m_tok = m_tok + nn.Embed(
             types.NUM_TL_STATES, d, embedding_init=layers.embed_init, name="map_tl"
         )(f.map_tl)
+        if cfg.route_embedding:
+            m_tok = m_tok + nn.Embed(
+                2, d, embedding_init=layers.embed_init, name="map_route"
+            )(f.map_on_route.astype(jnp.int32))
         map_mask = f.map_mask
 
         # Positional embedding of each token's pose.

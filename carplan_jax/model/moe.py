@@ -65,7 +65,10 @@ def route(logits: jax.Array, top_k: int, norm_topk: bool):
 class MoEFFN(nn.Module):
     """Shared + top-K routed SwiGLU experts on `h (..., D)` given router features.
 
-    Returns (F_sa `(..., D)`, probs `(..., E)`, selected `(..., E)` bool).
+    `router_norm` applies a LayerNorm to the router features before the gate.
+
+    Returns (F_sa `(..., D)`, probs `(..., E)`, selected `(..., E)` bool), and the
+    gate logits `(..., E)` as a 4th output when `return_logits` (for the z-loss).
     """
 
     dim: int
@@ -74,9 +77,15 @@ class MoEFFN(nn.Module):
     num_shared: int
     expert_hidden: int
     norm_topk: bool = True
+    router_norm: bool = False
+    return_logits: bool = False
 
     @nn.compact
     def __call__(self, h, router_features):
+        if self.router_norm:
+            # Un-normalised router features let the gate logits grow until the
+            # softmax saturates (top-2 becomes top-1 and experts die).
+            router_features = layers.LayerNorm(name="router_norm")(router_features)
         logits = layers.Dense(self.num_experts, use_bias=False, name="gate")(
             router_features
         )
@@ -90,7 +99,24 @@ class MoEFFN(nn.Module):
             y = y + layers.SwiGLU(
                 self.num_shared * self.expert_hidden, self.dim, name="shared"
             )(h)
+        if self.return_logits:
+            return y, probs, selected, logits
         return y, probs, selected
+
+
+def router_z_loss(logits: jax.Array, valid: jax.Array) -> jax.Array:
+    """ST-MoE router z-loss: mean over valid tokens of logsumexp(g)^2.
+
+    Args:
+      logits: `(..., E)` gate logits.
+      valid: `(...)` bool tokens.
+
+    Returns:
+      `()` loss (0 without valid tokens).
+    """
+    z = jax.nn.logsumexp(logits, axis=-1) ** 2
+    w = valid.astype(z.dtype)
+    return jnp.sum(z * w) / jnp.maximum(w.sum(), 1.0)
 
 
 def balance_loss(

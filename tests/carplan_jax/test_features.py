@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,9 +11,9 @@ import pytest
 import scenes
 from conftest import jit_item as _item  # noqa: E402
 
+from carplan_jax import drivable, types
 from carplan_jax import features as F
 from carplan_jax import reference_lines as RL
-from carplan_jax import types
 
 _feats = jax.jit(F.build_features, static_argnums=2)
 
@@ -66,8 +68,32 @@ def test_invariant_to_global_pose(tiny_cfg, tiny_item):
     st = scenes.make_scene(yaw=0.7, offset=(1234.0, -567.0))
     rl = RL.build_reference_lines(st, tiny_cfg.features)
     item = _item(st, rl, tiny_cfg.features)
-    for a, b in zip(jax.tree.leaves(item), jax.tree.leaves(tiny_item), strict=True):
+    # The road-edge samples kept for the drivable-area loss tie in distance on
+    # this symmetric road, so which of them fill the slots is arbitrary: compare
+    # the other fields directly and the edges with room for all of them.
+    edge_names = ("edge_xy", "edge_dir", "edge_dir_prev", "edge_valid")
+    strip = lambda b: b.replace(
+        targets=b.targets.replace(**{n: np.zeros(1) for n in edge_names})
+    )
+    for a, b in zip(
+        jax.tree.leaves(strip(item)), jax.tree.leaves(strip(tiny_item)), strict=True
+    ):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-3)
+    fc = dataclasses.replace(tiny_cfg.features, num_edge_points=512)
+    st0 = scenes.make_scene()
+    a = _item(st, RL.build_reference_lines(st, fc), fc)
+    b = _item(st0, RL.build_reference_lines(st0, fc), fc)
+    assert int(a.targets.edge_valid.sum()) == int(b.targets.edge_valid.sum()) == 500
+    # x on the edge samples (2 m apart): the distance is to the nearest sample
+    gx, gy = np.meshgrid(np.arange(-4.0, 31.0, 2.0), np.linspace(-7, 7, 8))
+    grid = jnp.asarray(np.stack([gx.ravel(), gy.ravel()], -1), jnp.float32)
+    sd = lambda b: np.asarray(
+        drivable.signed_distance(grid, *(getattr(b.targets, n) for n in edge_names))
+    )
+    np.testing.assert_allclose(sd(a), sd(b), atol=2e-2)
+    np.testing.assert_allclose(
+        np.abs(sd(b)), np.abs(np.abs(grid[:, 1]) - 5.25), atol=0.05
+    )
 
 
 def test_traffic_light_on_lane_piece(tiny_cfg):
