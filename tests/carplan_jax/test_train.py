@@ -146,6 +146,34 @@ def _train_losses(workdir) -> dict[int, float]:
 # Optimizer.
 
 
+def _final_state(workdir, init_params, config) -> tuple[int, train_state.TrainState]:
+    """The latest checkpointed training state of a run (params, opt state, rng)."""
+    tx, _ = optim.make_optimizer(
+        train.optim_config(config), train.train_config(config).num_steps
+    )
+    abstract = train_state.abstract(init_params, tx, train.train_config(config).seed)
+    manager = checkpointing.open_manager(
+        pathlib.Path(workdir) / "checkpoints", read_only=True
+    )
+    try:
+        step = checkpointing.latest_step(manager)
+        state, _, _ = checkpointing.restore(manager, step, abstract)
+    finally:
+        manager.close()
+    return step, state
+
+
+def _assert_same_state(a, b, atol=0.0) -> None:
+    """Every leaf (step, params, optimizer moments and counts, rng) is equal."""
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    paths = jax.tree_util.tree_leaves_with_path(a)
+    assert len(paths) > 4
+    for (path, x), y in zip(paths, jax.tree.leaves(b), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape, path
+        np.testing.assert_allclose(x, y, rtol=0, atol=atol, err_msg=str(path))
+
+
 def test_decay_mask_excludes_biases_norms_embeddings():
     params = {
         "dense": {"kernel": jnp.ones((3, 4)), "bias": jnp.ones(4)},
@@ -307,6 +335,12 @@ def test_resume_continues_exactly(tmp_path):
     a, b = _train_losses(full), _train_losses(part)
     assert sorted(b) == list(range(1, 13))
     assert a == b
+    # Not only the losses: the final params and optimizer state are identical.
+    init = toy_task(config).init_params
+    step_a, state_a = _final_state(full, init, config)
+    step_b, state_b = _final_state(part, init, config)
+    assert step_a == step_b == 12
+    _assert_same_state(state_a, state_b)
     # A finished run resumes to a no-op.
     again = train.train(config, part, task=toy_task(config), progress=False)
     assert again["step"] == 12 and again["resumed_from"] == 12
@@ -343,14 +377,22 @@ def test_nan_loss_stops_names_the_term_and_dumps(tmp_path):
 
 
 def test_batch_must_divide_by_devices(tmp_path):
-    config = ToyConfig()
-    bad = dataclasses.replace(
-        config, train=dataclasses.replace(config.train, batch_size=3)
+    # Two simulated devices in a child process (this process has one).
+    out = tmp_path / "out.json"
+    env = _child_env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    subprocess.run(
+        [sys.executable, str(THIS), "divisible", str(tmp_path / "run"), str(out)],
+        env=env,
+        cwd=ROOT,
+        check=True,
+        timeout=300,
     )
-    if jax.device_count() == 1:
-        pytest.skip("needs several devices")
-    with pytest.raises(train.TrainingError, match="divisible"):
-        train.train(bad, tmp_path, task=toy_task(bad), progress=False)
+    res = json.loads(out.read_text())
+    assert res["devices"] == 2
+    assert res["error"] == "TrainingError", res
+    assert "batch_size=3 must be divisible" in res["message"], res
+    assert "(2)" in res["message"], res
+    assert res["even_steps"] == 2  # batch 4 on 2 devices trains
 
 
 def test_train_config_validation():
@@ -409,6 +451,27 @@ def _child_train(workdir: str, sleep: str) -> None:
     )
 
 
+def _child_divisible(workdir: str, out: str) -> None:
+    """batch_size 3 on 2 devices is refused before training; 4 trains."""
+    config = ToyConfig()
+    res = {"devices": jax.device_count(), "error": None, "message": ""}
+    bad = dataclasses.replace(
+        config, train=dataclasses.replace(config.train, batch_size=3)
+    )
+    try:
+        train.train(bad, workdir + "-bad", task=toy_task(bad), progress=False)
+    except Exception as e:  # reported to the parent test
+        res["error"], res["message"] = type(e).__name__, str(e)
+    good = dataclasses.replace(
+        config, train=dataclasses.replace(config.train, batch_size=4)
+    )
+    summary = train.train(
+        good, workdir, task=toy_task(good), progress=False, stop_after=2
+    )
+    res["even_steps"] = summary["step"]
+    pathlib.Path(out).write_text(json.dumps(res))
+
+
 def test_two_fake_devices_match_one_device(tmp_path):
     out = tmp_path / "out.json"
     env = _child_env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
@@ -417,7 +480,7 @@ def test_two_fake_devices_match_one_device(tmp_path):
         env=env,
         cwd=ROOT,
         check=True,
-        timeout=120,
+        timeout=300,
     )
     res = json.loads(out.read_text())
     np.testing.assert_allclose(res["1"]["losses"], res["2"]["losses"], rtol=1e-5)
@@ -437,7 +500,8 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
         [sys.executable, str(THIS), "train", str(killed), "0.1"], env=env, cwd=ROOT
     )
     log = killed / "log.jsonl"
-    deadline = time.time() + 90
+    # Generous: a busy machine may take long to start the child (not a timing test).
+    deadline = time.time() + 600
     while time.time() < deadline:
         steps = [e["step"] for e in _safe_log(log) if e.get("event") == "train"]
         if steps and max(steps) >= 13:
@@ -458,9 +522,9 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
         env=env,
         cwd=ROOT,
         check=True,
-        timeout=120,
+        timeout=300,
     )
-    assert ref.wait(timeout=120) == 0
+    assert ref.wait(timeout=300) == 0
     a, b = _train_losses(full), _train_losses(killed)
     assert sorted(a) == sorted(b) == list(range(1, 41))
     resume = [e for e in _read_log(killed) if e["event"] == "resume"]
@@ -513,8 +577,32 @@ def _child_carplan(workdir: str, out: str) -> None:
         argv += ["--set", item]
     rc = train.main(argv)
     t2 = time.perf_counter()
+    # The same 5 steps without interruption: the same final state, bit for bit.
+    full = pathlib.Path(workdir) / "full"
+    train.train(cfg, full, progress=False)
+    from carplan_jax import policy  # noqa: PLC0415
+
+    init = lambda key: policy.init_train(key, cfg)
+    step_a, state_a = _final_state(run, init, cfg)
+    step_b, state_b = _final_state(full, init, cfg)
+    diff = max(
+        float(np.max(np.abs(np.asarray(x) - np.asarray(y)), initial=0.0))
+        for x, y in zip(jax.tree.leaves(state_a), jax.tree.leaves(state_b), strict=True)
+    )
+    same_tree = jax.tree.structure(state_a) == jax.tree.structure(state_b)
+    opt_leaves = len(jax.tree.leaves(state_a.opt_state))
     pathlib.Path(out).write_text(
-        json.dumps({"first": first["step"], "rc": rc, "times": [t1 - t0, t2 - t1]})
+        json.dumps(
+            {
+                "first": first["step"],
+                "rc": rc,
+                "times": [t1 - t0, t2 - t1],
+                "final_steps": [step_a, step_b],
+                "same_tree": same_tree,
+                "opt_leaves": opt_leaves,
+                "max_state_diff": diff,
+            }
+        )
     )
 
 
@@ -529,10 +617,14 @@ def test_tiny_carplan_trains_resumes_and_exports(tmp_path):
         env=env,
         cwd=ROOT,
         check=True,
-        timeout=540,
+        timeout=1200,
     )
     res = json.loads(out.read_text())
     assert res["first"] == 3 and res["rc"] == 0
+    # Resumed (3 + 2 steps) == uninterrupted (5): params and optimizer state.
+    assert res["final_steps"] == [5, 5] and res["same_tree"]
+    assert res["opt_leaves"] > 0
+    assert res["max_state_diff"] == 0.0, res
     run = tmp_path / "run"
     log = _read_log(run)
     resume = [e for e in log if e["event"] == "resume"]
@@ -630,3 +722,5 @@ if __name__ == "__main__":
         _child_train(sys.argv[2], sys.argv[3])
     elif sys.argv[1] == "carplan":
         _child_carplan(sys.argv[2], sys.argv[3])
+    elif sys.argv[1] == "divisible":
+        _child_divisible(sys.argv[2], sys.argv[3])
