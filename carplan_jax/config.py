@@ -138,6 +138,8 @@ class ModelConfig:
       route_embedding: add an on-route embedding to lane map tokens and to the
         reference lines (False only for checkpoints trained without it).
       router_norm: LayerNorm on the router features before the gate.
+      traj_smoothing: sigma [steps] of the fixed Gaussian time filter on the
+        trajectory head's outputs (0 = off, as trained before it existed).
     """
 
     dim: int = 128
@@ -166,6 +168,7 @@ class ModelConfig:
     disp_scale: float = 1.0
     route_embedding: bool = False
     router_norm: bool = False
+    traj_smoothing: float = 0.0
 
     def __post_init__(self):
         for name in (

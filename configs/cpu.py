@@ -26,6 +26,7 @@ def get_config() -> _config.ExperimentConfig:
             use_aux_prediction=True,
             route_embedding=True,
             router_norm=True,
+            traj_smoothing=2.0,
             dense_swiglu_hidden=128,
             drop_path=0.1,
         ),

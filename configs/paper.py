@@ -7,7 +7,10 @@ def get_config() -> _config.ExperimentConfig:
     return _config.ExperimentConfig(
         name="paper",
         model=_config.ModelConfig(
-            use_aux_prediction=True, route_embedding=True, router_norm=True
+            use_aux_prediction=True,
+            route_embedding=True,
+            router_norm=True,
+            traj_smoothing=2.0,
         ),
         features=_config.FeatureConfig(),
         loss=_config.LossConfig(),

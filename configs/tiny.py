@@ -21,6 +21,7 @@ def get_config() -> _config.ExperimentConfig:
             use_aux_prediction=True,
             route_embedding=True,
             router_norm=True,
+            traj_smoothing=2.0,
             dense_swiglu_hidden=16,
         ),
         features=_config.FeatureConfig(

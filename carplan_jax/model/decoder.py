@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax.numpy as jnp
+import numpy as np
 
 from carplan_jax.config import ModelConfig
 from carplan_jax.model import encoder as _encoder
@@ -171,11 +172,33 @@ class MoELayer(nn.Module):
         return out, probs, selected, logits
 
 
+def smoothing_matrix(num: int, sigma: float) -> np.ndarray:
+    """`(T, T)` row-normalised Gaussian smoothing over time (sigma in steps).
+
+    Row t averages the raw outputs around step t; rows are renormalised at the
+    ends so that a constant (or, away from the ends, linear) signal passes
+    unchanged. sigma = 0 gives the identity.
+    """
+    if sigma <= 0:
+        return np.eye(num, dtype=np.float32)
+    idx = np.arange(num)
+    w = np.exp(-0.5 * ((idx[:, None] - idx[None, :]) / sigma) ** 2)
+    return (w / w.sum(-1, keepdims=True)).astype(np.float32)
+
+
 class TrajectoryHead(nn.Module):
-    """Queries `(..., D)` -> trajectories `(..., T, 6)` and logits `(...)`."""
+    """Queries `(..., D)` -> trajectories `(..., T, 6)` and logits `(...)`.
+
+    With `smoothing > 0` every output channel passes through a fixed Gaussian
+    filter over time (`smoothing_matrix`), in training and inference alike: the
+    MLP's per-step outputs are independent, and their step-to-step noise
+    inflates the plan's arc length (the tracking controller then speeds up,
+    most at low speed) and its jerk.
+    """
 
     dim: int
     num_future: int
+    smoothing: float = 0.0
 
     @nn.compact
     def __call__(self, q):
@@ -187,6 +210,9 @@ class TrajectoryHead(nn.Module):
         traj = jnp.concatenate(
             [loc.reshape(shape), yaw.reshape(shape), vel.reshape(shape)], -1
         )
+        if self.smoothing > 0:
+            smooth = jnp.asarray(smoothing_matrix(t, self.smoothing))
+            traj = jnp.einsum("ts,...sc->...tc", smooth, traj)
         logits = layers.MLP(self.dim, 1, name="score")(q)[..., 0]
         return traj, logits
 
@@ -235,7 +261,9 @@ class Decoder(nn.Module):
                 all_sel.append(sel)
                 all_logits.append(gate)
         q = jnp.where(ref_mask[..., None, None], q, 0.0)
-        traj, logits = TrajectoryHead(d, cfg.num_future, name="head")(q)
+        traj, logits = TrajectoryHead(
+            d, cfg.num_future, cfg.traj_smoothing, name="head"
+        )(q)
         e = cfg.num_experts
         if all_probs:
             probs = jnp.stack(all_probs, -4)

@@ -353,3 +353,33 @@ def test_compute_loss_adds_z_and_drivable_terms(tiny):
     )
     np.testing.assert_allclose(float(total), float(want), rtol=1e-5)
     assert float(m["z"]) > 0 and tiny.model.use_aux_prediction
+
+
+# --------------------------------------------------------------------------
+# Smooth trajectory head.
+
+
+def test_smoothing_matrix_rows_and_linear_signals():
+    from carplan_jax.model import decoder
+
+    s = decoder.smoothing_matrix(80, 2.0)
+    np.testing.assert_allclose(s.sum(-1), 1.0, rtol=1e-6)
+    np.testing.assert_array_equal(decoder.smoothing_matrix(5, 0.0), np.eye(5))
+    lin = np.arange(80, dtype=np.float32) * 0.7 + 3.0
+    np.testing.assert_allclose((s @ lin)[10:70], lin[10:70], atol=1e-3)
+    noise = np.random.default_rng(0).normal(size=80).astype(np.float32)
+    assert np.std(np.diff(s @ noise, 3)) < 0.05 * np.std(np.diff(noise, 3))
+
+
+def test_smoothed_head_has_lower_jerk_with_the_same_weights():
+    from carplan_jax.model import decoder
+
+    q = jax.random.normal(jax.random.key(0), (3, 16))
+    raw = decoder.TrajectoryHead(16, 80, 0.0)
+    smooth = decoder.TrajectoryHead(16, 80, 2.0)
+    params = raw.init(jax.random.key(1), q)
+    t_raw, l_raw = raw.apply(params, q)
+    t_smooth, l_smooth = smooth.apply(params, q)
+    np.testing.assert_array_equal(np.asarray(l_raw), np.asarray(l_smooth))
+    jerk = lambda t: float(jnp.std(jnp.diff(t[..., :2], 3, axis=-2)))
+    assert jerk(t_smooth) < 0.1 * jerk(t_raw)
