@@ -1,17 +1,27 @@
 """Simulator benchmark: 80-step closed-loop rollouts, JSON out.
 
-Workload (the issue's): the real 128-object WOMD tf.Example scene (20,000 roadgraph
-points) tiled to B scenarios; IDM sim agents for every valid non-SDC object; a
-constant-velocity SDC; with and without the per-step SDC metrics (overlap, offroad,
-LatentDriver and route progression). Reports compile time, scenario-steps/s and
-object-steps/s (median of --repeats timed runs after one warm-up), XLA's memory
-estimate of the compiled program and the process peak RSS.
+Scene: the real 128-object WOMD tf.Example scene (20,000 roadgraph points) tiled to
+B scenarios; IDM sim agents for every valid non-SDC object; a constant-velocity SDC.
+Three workloads, each reported separately:
 
-  python bench/bench_sim.py --batch 1 8 32 128 --repeats 3 > bench_sim.json
+- `sim_only`: the simulation loop alone (no metrics);
+- `sdc_metrics`: plus the per-step SDC metrics the AR/OR/CR/PR protocol needs
+  (SDC overlap, SDC offroad against road edges pre-filtered near its log,
+  LatentDriver and route progression);
+- `waymax_metrics`: Waymax's own per-step workload, like for like: overlap,
+  offroad and kinematic infeasibility for all 128 objects every step, offroad
+  searched over every valid road-edge sample of the 20,000 roadgraph points (the
+  same result as `metrics.offroad` on the full roadgraph), run with
+  `compat="waymax"`.
 
-Waymax on this kind of machine (ARCHITECTURE.md, jax 0.10.2, 2-core CPU): about
-65 scenario-steps/s at B=1 and 49 at B=8/32 simulation only, about 4 scenario-steps/s
-with its per-step metrics (B=1).
+Reports compile time, scenario-steps/s and object-steps/s (median of --repeats
+timed runs after one warm-up), XLA's memory estimate and the process peak RSS.
+
+  python bench/bench_sim.py --batch 1 8 --repeats 3 > bench_sim.json
+
+Real Waymax on this kind of machine (2-core CPU, jax 0.10.2): about 65
+scenario-steps/s at B=1 and 49 at B=8/32 simulation only; 4.28 scenario-steps/s at
+B=1 with its per-step metrics (offroad 101 ms per step, IDM 26 ms).
 """
 
 from __future__ import annotations
@@ -37,7 +47,12 @@ from waymax_lite import io, rollout, runner  # noqa: E402
 DEFAULT_FILE = (
     ROOT.parent / "shared" / "data" / "womd" / "motion_data_one_example.tfrecord"
 )
-WAYMAX_REFERENCE = {"sim_only_b1": 65.0, "sim_only_b32": 49.0, "with_metrics_b1": 4.0}
+WAYMAX_REFERENCE = {
+    "sim_only_b1": 65.0,
+    "sim_only_b32": 49.0,
+    "waymax_metrics_b1": 4.28,
+}
+WORKLOADS = ("sim_only", "sdc_metrics", "waymax_metrics")
 
 
 def _tile(state, batch):
@@ -45,8 +60,23 @@ def _tile(state, batch):
     return jax.tree.map(lambda x: np.stack([x] * batch), host)
 
 
-def bench_one(state, batch, metrics_on, agents, repeats):
-    cfg = rollout.RolloutConfig(agents=agents, compute_metrics=metrics_on)
+def _num_edges(state) -> int:
+    rg = state.roadgraph_points
+    edge = np.asarray(rg.valid) & np.isin(np.asarray(rg.types), (15, 16))
+    return int(edge.sum())
+
+
+def bench_one(state, batch, workload, agents, repeats, compat="latentdriver"):
+    if workload == "waymax_metrics":
+        # Static capacity of the edge set: every valid road edge of the scene.
+        cap = -(-max(_num_edges(state), 1) // 256) * 256
+        cfg = rollout.RolloutConfig(
+            agents=agents, compat="waymax", object_metrics=True, object_edge_points=cap
+        )
+    else:
+        cfg = rollout.RolloutConfig(
+            agents=agents, compat=compat, compute_metrics=workload == "sdc_metrics"
+        )
     fn = rollout.make_batched_rollout(
         runner.builtin_sdc_actor("constant_velocity"), cfg
     )
@@ -57,7 +87,9 @@ def bench_one(state, batch, metrics_on, agents, repeats):
     compiled = lowered.compile()
     compile_s = time.perf_counter() - start
     mem = compiled.memory_analysis()
-    jax.block_until_ready(compiled(None, states, keys))  # warm-up
+    warm = jax.block_until_ready(compiled(None, states, keys))
+    if workload == "waymax_metrics":
+        assert bool(np.asarray(warm.metrics.objects["edges_fit"]).all())
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -67,9 +99,10 @@ def bench_one(state, batch, metrics_on, agents, repeats):
     steps = batch * cfg.num_steps
     num_objects = state.log_trajectory.num_objects
     return {
+        "workload": workload,
         "batch": batch,
         "agents": agents,
-        "metrics": metrics_on,
+        "compat": cfg.compat,
         "compile_s": round(compile_s, 3),
         "rollout_s_median": round(median, 4),
         "rollout_s_all": [round(t, 4) for t in times],
@@ -87,14 +120,22 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--agents", choices=["idm", "log"], default="idm")
     parser.add_argument(
-        "--no-sim-only", action="store_true", help="skip metrics-off runs"
+        "--workloads", nargs="+", choices=WORKLOADS, default=list(WORKLOADS)
+    )
+    parser.add_argument(
+        "--compat",
+        choices=["latentdriver", "waymax"],
+        default="latentdriver",
+        help="protocol of the sim_only / sdc_metrics runs (waymax_metrics: waymax)",
     )
     args = parser.parse_args(argv)
     state = next(io.load_womd(args.file))
     results = []
     for batch in args.batch:
-        for metrics_on in [True] if args.no_sim_only else [False, True]:
-            r = bench_one(state, batch, metrics_on, args.agents, args.repeats)
+        for workload in args.workloads:
+            r = bench_one(
+                state, batch, workload, args.agents, args.repeats, args.compat
+            )
             print(json.dumps(r), file=sys.stderr)
             results.append(r)
     out = {
@@ -102,6 +143,8 @@ def main(argv=None):
         "scene": pathlib.Path(args.file).name,
         "num_objects": int(state.log_trajectory.num_objects),
         "num_roadgraph_points": int(state.roadgraph_points.num_points),
+        "num_road_edge_points": _num_edges(state),
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "machine": {
             "cpu_count": os.cpu_count(),
             "platform": platform.platform(),

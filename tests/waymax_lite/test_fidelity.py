@@ -469,3 +469,43 @@ def test_corrupt_length_without_crc_is_a_data_error(tmp_path):
     path.write_bytes(bytes(raw))
     with pytest.raises(io.DataError, match=r"record 0: field 'data'"):
         list(io.read_tfrecord(path, check_crc=False))
+
+
+# ------------------------------------------- 8. Waymax's all-object workload
+
+
+def test_object_metrics_equal_the_full_metrics():
+    # Object 1 drifts across the y = 6 road edge; object 2 runs into the SDC.
+    state = straight_road_scene(
+        speeds=(10.0, 6.0, 14.0), starts=(0.0, 35.0, -30.0), lanes=(0.0, 3.5, 0.0)
+    )
+    log = state.log_trajectory
+    t = jnp.arange(T) * 0.1
+    log = log.replace(y=log.y.at[1].set(3.5 + 0.6 * t), vel_y=log.vel_y.at[1].set(0.6))
+    state = state.replace(log_trajectory=log)
+    cfg = rollout.RolloutConfig(
+        agents="log", object_metrics=True, object_edge_points=1024
+    )
+    actor = runner.builtin_sdc_actor("stationary")
+    out = jax.jit(lambda s: rollout.rollout(s, actor, cfg))(state)
+    ob = out.metrics.objects
+    assert bool(ob["edges_fit"].all())
+    final = out.final_state
+    from waymax_lite import metrics
+
+    for j, step in enumerate(np.asarray(out.metrics.timestep)):
+        s = final.replace(timestep=jnp.asarray(step, jnp.int32))
+        valid = np.asarray(s.sim_trajectory.valid[:, step])
+        full = np.asarray(metrics.offroad(s).value > 0)
+        # Valid objects as the full metric; placeholder slots report False.
+        np.testing.assert_array_equal(ob["offroad"][j], full & valid)
+        np.testing.assert_array_equal(ob["overlap"][j], metrics.overlap(s).value > 0)
+    assert bool(ob["offroad"][:, 1].any()) and not bool(ob["offroad"][0, 1])
+    assert bool(ob["overlap"][:, 0].any())
+    # Too small an edge capacity is reported, not hidden.
+    assert bool(ob["exact"].all())
+    small = rollout.RolloutConfig(
+        agents="log", object_metrics=True, object_edge_points=8
+    )
+    out = jax.jit(lambda s: rollout.rollout(s, actor, small))(state)
+    assert not bool(out.metrics.objects["edges_fit"].any())
