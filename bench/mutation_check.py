@@ -102,7 +102,7 @@ MUTATIONS = [
         "        + lc.w_cls * l_cls\n",
         "        + l_cls\n",
         (CJ + "test_losses.py", CJ + "test_values.py"),
-        k="plan_loss or weighted",
+        k="plan_loss_regresses",
         why="the total ignores the cls weight",
     ),
     Mutation(
@@ -111,7 +111,7 @@ MUTATIONS = [
         "    bin_len = fc.ref_points * fc.ref_spacing / k\n",
         "    bin_len = fc.ref_points * fc.ref_spacing / (k + 1)\n",
         (CJ + "test_losses.py", CJ + "test_values.py"),
-        k="target_mode or plan_loss",
+        k="target_mode",
         why="PLUTO's target-mode bin length",
     ),
     # --- policy / open-loop metrics -------------------------------------------
@@ -121,7 +121,7 @@ MUTATIONS = [
         "        head = geometry.wrap_angle(traj[..., 2] + yaw)",
         "        head = geometry.wrap_angle(traj[..., 2])",
         (CJ + "test_policy.py", CJ + "test_values.py"),
-        k="to_global or readme",
+        k="to_global",
         why="to_global leaves the heading in the AV frame",
     ),
     Mutation(
@@ -151,6 +151,7 @@ MUTATIONS = [
         "    return jnp.any(dist.reshape(n, 4) > 0, axis=-1), has_edges",
         "    return jnp.all(dist.reshape(n, 4) > 0, axis=-1), has_edges",
         (WL + "test_metrics.py",),
+        k="offroad",
         why="offroad only when every corner is off-road",
     ),
     Mutation(
@@ -176,6 +177,7 @@ MUTATIONS = [
         "        y = trajectory.y + trajectory.vel_y * dt + 0.5 * accel * sin * dt**2",
         "        y = trajectory.y + trajectory.vel_y * dt",
         (WL + "test_dynamics.py",),
+        k="bicycle",
         why="bicycle forward step drops the acceleration term in y",
     ),
     Mutation(
@@ -184,6 +186,7 @@ MUTATIONS = [
         "(s_star / gap) ** 2",
         "(s_star / gap) ** 1",
         (WL + "test_agents.py",),
+        k="idm",
         why="IDM interaction term linear instead of squared",
     ),
     Mutation(
@@ -192,6 +195,7 @@ MUTATIONS = [
         "        + speed * (speed - lead_vel) / (2.0 * jnp.sqrt(a * b)),",
         "        + speed * (speed - lead_vel) / jnp.sqrt(a * b),",
         (WL + "test_agents.py",),
+        k="idm",
         why="IDM desired gap without the factor 2",
     ),
     # --- evaluation aggregation -------------------------------------------------
