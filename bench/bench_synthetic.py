@@ -4,10 +4,15 @@ Measures, at the default `SyntheticConfig` sizes: scenarios/s generated
 single-threaded (host numpy, including the SimulatorState conversion), the
 CPU time per scene, the time of one batch of 32 (serial; with a fresh 2-process
 pool, start-up included) and the steady-state time per batch of the persistent
-pool of `iterate_batches` (the training stream). Wall times depend on the load
-of the machine, which is printed.
+pool of `iterate_batches` (the training stream). Then the training set's
+path: samples/s of `generate_windows` (several 91-step windows per simulated
+episode) and of the sample-store writer (`carplan_jax.data.write_sample_store`:
+windows + features + shards on disk, `--workers` processes, start-up included),
+with the projected time to write `--target` samples. Wall times depend on the
+load of the machine, which is printed.
 
 Usage: python bench/bench_synthetic.py [--num 40] [--batch 32] [--workers 2]
+         [--windows 8] [--stride 10] [--store-scenes 16] [--config cpu]
 """
 
 from __future__ import annotations
@@ -27,6 +32,11 @@ def main():
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--split", default="synthetic-train")
+    ap.add_argument("--windows", type=int, default=8)
+    ap.add_argument("--stride", type=int, default=10)
+    ap.add_argument("--store-scenes", type=int, default=16, help="0: skip the store")
+    ap.add_argument("--config", default="cpu", help="feature config of the store")
+    ap.add_argument("--target", type=int, default=200_000)
     args = ap.parse_args()
     cfg = S.SyntheticConfig()
     S.generate_scenario(args.split, 10**6, cfg)  # warm imports / first-call costs
@@ -59,6 +69,8 @@ def main():
         for _ in it:
             pass
         stream_pool = (time.perf_counter() - t3) / 2
+    windows = _windows(args, cfg)
+    store = _store(args) if args.store_scenes > 0 else None
     print(
         json.dumps(
             dict(
@@ -79,12 +91,77 @@ def main():
                 if stream_pool is None
                 else round(stream_pool, 2),
                 pool_workers=args.workers,
+                windows=windows,
+                store=store,
                 cpus=os.cpu_count(),
                 load_avg_1m=round(os.getloadavg()[0], 2),
                 machine=platform.machine(),
             ),
             indent=2,
         )
+    )
+
+
+def _windows(args, cfg) -> dict:
+    """Samples/s of several windows per episode (single process)."""
+    n = max(args.num // 4, 2)
+    t0, samples = time.perf_counter(), 0
+    for k in range(n):
+        try:
+            samples += len(
+                S.generate_windows(args.split, 5000 + k, cfg, args.windows, args.stride)
+            )
+        except S.GenerationError:
+            pass
+    wall = time.perf_counter() - t0
+    return dict(
+        windows_per_episode=args.windows,
+        stride_steps=args.stride,
+        episodes=n,
+        accepted_windows_per_episode=round(samples / n, 2),
+        samples_per_s_single_thread=round(samples / wall, 2),
+    )
+
+
+def _store(args) -> dict:
+    """The sample-store writer end to end (fresh temporary store)."""
+    import tempfile  # noqa: PLC0415
+
+    from carplan_jax import config as _config  # noqa: PLC0415
+    from carplan_jax import data  # noqa: PLC0415
+
+    fc = _config.load_config(args.config).features
+    # As many samples as `store_scenes` episodes give, one shard per worker-job.
+    per_shard = max(args.store_scenes // max(args.workers, 1), 1)
+    target = args.store_scenes * args.windows * 8 // 10
+    with tempfile.TemporaryDirectory() as root:
+        t0 = time.perf_counter()
+        store = data.write_sample_store(
+            root,
+            target,
+            fc,
+            windows=args.windows,
+            stride=args.stride,
+            scenes_per_shard=per_shard,
+            num_workers=args.workers,
+            progress=False,
+        )
+        wall = time.perf_counter() - t0
+        written = sum(store.counts)
+        nbytes = sum(
+            f.stat().st_size for f in __import__("pathlib").Path(store.root).rglob("*")
+        )
+    rate = written / wall
+    return dict(
+        feature_config=args.config,
+        workers=args.workers,
+        samples_written=written,
+        wall_s=round(wall, 1),
+        samples_per_s=round(rate, 2),
+        bytes_per_sample=round(nbytes / max(written, 1)),
+        target_samples=args.target,
+        projected_hours_for_target=round(args.target / rate / 3600, 2),
+        projected_disk_gb_for_target=round(args.target * nbytes / written / 1e9, 1),
     )
 
 

@@ -3,7 +3,7 @@
 Runs the real training loop (`carplan_jax.train.train`) on synthetic data for a
 few steps per config and prints one JSON object:
 
-    python bench/bench_train.py --configs cpu,paper --steps 20
+    python bench/bench_train.py --configs cpu --steps 20   # (cpu,paper: both)
 
 Per config: `samples_per_s` and `step_time_s` (steady state, first step with
 compilation excluded), `input_share` (share of step time the loop waited for the
@@ -52,6 +52,9 @@ def bench_config(name: str, steps: int, overrides: list[str], cache_dir: str) ->
         name,
         [
             f"train.synthetic_pool={pool}",
+            # A small pool, not the run's sample store; no closed-loop validation.
+            "train.train_samples=0",
+            "train.closed_loop_every=0",
             "train.eval_every=0",
             "train.ckpt_every=0",
             "train.eval_size=0",
@@ -103,7 +106,7 @@ def bench_config(name: str, steps: int, overrides: list[str], cache_dir: str) ->
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--configs", default="cpu,paper")
+    p.add_argument("--configs", default="cpu")
     p.add_argument("--steps", type=int, default=20, help="timed steps per config")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--cache-dir", default="", help="sample cache ('' = default)")

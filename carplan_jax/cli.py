@@ -3,6 +3,7 @@
 carplan train --config cpu --workdir runs/cpu [--set k=v] [--steps N]
 carplan eval --checkpoint runs/cpu --data synthetic-val [--num N]
              [--agents idm|log|both] [--replan-every 1] [--out runs/cpu/eval]
+             [--no-breakdown]   # results.md ends with a failure breakdown
 carplan demo [--out runs/demo]          # the README's main job, no download
 """
 
@@ -116,7 +117,7 @@ def run_eval(args: argparse.Namespace) -> int:
         return 1
     out_dir = pathlib.Path(args.out or pathlib.Path(args.checkpoint) / "eval")
     baselines = [b for b in args.baselines.split(",") if b]
-    rows, records = {}, []
+    rows, records, breakdowns = {}, [], []
     for mode in _modes(args.agents):
         for name in baselines:
             res = evaluate.evaluate_baseline(
@@ -142,9 +143,24 @@ def run_eval(args: argparse.Namespace) -> int:
             description=f"carplan/{mode}",
         )
         rows[_label("CarPLAN", mode)] = res.summary
-        records.append(evaluate.result_record("CarPLAN", mode, res))
+        record = evaluate.result_record("CarPLAN", mode, res)
+        if not args.no_breakdown:
+            fails = evaluate.failure_breakdown(
+                params,
+                config,
+                scenarios,
+                res,
+                agents=mode,
+                replan_every=args.replan_every,
+                batch_size=args.batch_size,
+            )
+            record["failures"] = fails
+            breakdowns.append(
+                evaluate.failure_table(fails, len(scenarios), _label("CarPLAN", mode))
+            )
+        records.append(record)
         carplan_result = res
-    table = evaluation.results_table(rows)
+    table = evaluation.results_table(rows) + "".join(breakdowns)
     print(table)
     evaluate.write_results(records, table, out_dir)
     gifs = []
@@ -199,7 +215,8 @@ def run_demo(args: argparse.Namespace) -> int:
         num=args.num,
         agents="idm",
         replan_every=1,
-        baselines="log,constant_velocity,stationary,idm_route",
+        baselines="log,log_plan,constant_velocity,stationary,idm_route",
+        no_breakdown=False,
         batch_size=args.batch_size,
         out=str(out / "eval"),
         gifs=1,
@@ -226,7 +243,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--num", type=int, default=None)
     ev.add_argument("--agents", choices=["idm", "log", "both"], default="idm")
     ev.add_argument("--replan-every", type=int, default=1)
-    ev.add_argument("--baselines", default="log,constant_velocity,stationary,idm_route")
+    ev.add_argument(
+        "--baselines", default="log,log_plan,constant_velocity,stationary,idm_route"
+    )
+    ev.add_argument(
+        "--no-breakdown",
+        action="store_true",
+        help="skip the per-failure breakdown (it re-runs the failed episodes)",
+    )
     ev.add_argument("--batch-size", type=int, default=16)
     ev.add_argument("--gifs", type=int, default=4, help="worst scenes rendered as GIFs")
     ev.add_argument("--out", default=None)

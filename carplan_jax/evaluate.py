@@ -33,7 +33,14 @@ from carplan_jax import baselines, checkpointing, features, policy, reference_li
 from carplan_jax import config as _config
 from waymax_lite import controller, datatypes, rollout, runner
 
-BASELINES = ("log", "expert", "constant_velocity", "stationary", "idm_route")
+BASELINES = (
+    "log",
+    "log_plan",
+    "expert",
+    "constant_velocity",
+    "stationary",
+    "idm_route",
+)
 
 
 @struct.dataclass
@@ -98,6 +105,8 @@ def carplan_actor(
         extra = {
             "experts": selected[:, best],  # (L, E) bool
             "score": jax.nn.softmax(out.logits.reshape(r * k))[best],
+            # The selected candidate's reference line is on the route.
+            "on_route": feats.ref_on_route[best // k] & out.has_reference,
         }
         plan = controller.Plan(
             xy=glob[:horizon, :2], yaw=glob[:horizon, 2], valid=jnp.asarray(True)
@@ -109,6 +118,7 @@ def carplan_actor(
             (config.model.num_moe_layers, config.model.num_experts), bool
         ),
         "score": jnp.zeros((), jnp.float32),
+        "on_route": jnp.zeros((), bool),
     }
     return controller.planning_actor(
         plan_fn,
@@ -188,6 +198,16 @@ def evaluate_baseline(
 ) -> runner.EvalResult:
     """A baseline SDC policy in the same harness (see `BASELINES`)."""
     cfg = rollout.RolloutConfig(agents=agents)
+    if name == "log_plan":
+        return runner.evaluate_policy(
+            scenarios,
+            log_plan_actor(),
+            cfg,
+            batch_size=batch_size,
+            progress=progress,
+            total=total,
+            description=f"{name}/{agents}",
+        )
     if name == "idm_route":
         config = config or _config.load_config("cpu")
         return runner.evaluate_policy(
@@ -239,3 +259,352 @@ def write_results(records: list[dict], table: str, out_dir: pathlib.Path) -> Non
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "results.json").write_text(json.dumps(records, indent=2))
     (out_dir / "results.md").write_text(table)
+
+
+# ----------------------------------------------------------------------------
+# The logged future as the plan: the ceiling of any planner on this controller.
+
+
+def log_plan_actor(
+    horizon: int = datatypes.NUM_FUTURE_STEPS,
+    controller_config: controller.ControllerConfig = controller.ControllerConfig(),
+):
+    """The SDC's logged future fed as the plan through `planning_actor`.
+
+    Same chain as CarPLAN (plan -> `controller.track` -> bicycle), replanning
+    every step: what is lost here is lost to the controller, not the planner.
+    Past the end of the log the last logged pose is held.
+    """
+
+    def plan_fn(params, state, rng):
+        del params, rng
+        sdc = jnp.argmax(state.object_metadata.is_sdc)
+        log = state.log_trajectory
+        n = log.x.shape[-1]
+        t = jnp.clip(state.timestep + 1 + jnp.arange(horizon), 0, n - 1)
+        xy = jnp.stack([log.x[sdc, t], log.y[sdc, t]], -1)
+        plan = controller.Plan(
+            xy=xy, yaw=log.yaw[sdc, t], valid=jnp.any(log.valid[sdc, t])
+        )
+        return plan, jnp.zeros((), jnp.float32)
+
+    return controller.planning_actor(
+        plan_fn,
+        horizon,
+        config=controller_config,
+        name="log_plan",
+        extra_init=jnp.zeros((), jnp.float32),
+    )
+
+
+# ----------------------------------------------------------------------------
+# Closed-loop validation on synthetic-dev during training.
+
+DEV_SPLIT = "synthetic-dev"
+
+
+@struct.dataclass
+class DevSet:
+    """Batched dev scenarios `[N, ...]` and their host-built actor inputs."""
+
+    states: datatypes.SimulatorState
+    inputs: ScenarioInputs
+    intention: np.ndarray  # [N] int32
+
+
+def dev_scenarios(
+    config: _config.ExperimentConfig,
+    num: int,
+    *,
+    cache_dir: str | None = "",
+    synthetic_config: Any = None,
+) -> DevSet:
+    """The first `num` `synthetic-dev` scenes with reference lines and polylines.
+
+    Built once, then read from the cache (keyed by the generator and feature
+    code, the synthetic and feature configs and `num`), so a validation is only
+    the rollout. `synthetic-val` / `synthetic-test` are never touched.
+    """
+    import os  # noqa: PLC0415
+    import pickle  # noqa: PLC0415
+
+    from carplan_jax import data  # noqa: PLC0415
+    from waymax_lite import synthetic  # noqa: PLC0415
+
+    key = {
+        "split": DEV_SPLIT,
+        "n": int(num),
+        "code": data.code_fingerprint(),
+        "synthetic": repr(synthetic_config),
+        "features": dataclasses.asdict(config.features),
+    }
+    path = None
+    if cache_dir is not None:
+        path = data._cache_path(cache_dir, "dev", key)[: -len(".npz")] + ".pkl"
+        if os.path.exists(path):
+            try:
+                with open(path, "rb") as f:
+                    return pickle.load(f)
+            except (OSError, pickle.UnpicklingError, EOFError, AttributeError):
+                pass  # unreadable cache: rebuild
+    cfg = synthetic.SyntheticConfig() if synthetic_config is None else synthetic_config
+    states, inputs, intent = [], [], []
+    for k in range(num):
+        state = jax.tree.map(
+            np.asarray, synthetic.generate_scenario(DEV_SPLIT, k, cfg)[0]
+        )
+        states.append(state)
+        inputs.append(jax.tree.map(np.asarray, scenario_inputs(state, config)))
+        intent.append(_intention(state))
+    stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)  # noqa: E731
+    dev = DevSet(
+        states=stack(states), inputs=stack(inputs), intention=np.asarray(intent)
+    )
+    if path is not None:
+        tmp = f"{path}.tmp{os.getpid()}"
+        with open(tmp, "wb") as f:
+            pickle.dump(dev, f)
+        os.replace(tmp, path)
+    return dev
+
+
+def _intention(state: datatypes.SimulatorState) -> int:
+    from waymax_lite import evaluation  # noqa: PLC0415
+
+    log = state.log_trajectory
+    sdc = int(np.argmax(np.asarray(state.object_metadata.is_sdc)))
+    xy = np.stack([np.asarray(log.x[sdc]), np.asarray(log.y[sdc])], -1)
+    return int(
+        evaluation.intention_class(
+            xy, np.asarray(log.yaw[sdc]), np.asarray(log.valid[sdc])
+        )
+    )
+
+
+# Ranks checkpoints: AR[95:75] first, lower OR breaks ties (OR <= 100, and AR
+# over N <= 1000 scenes moves in steps of >= 0.02, so 1e-5 * OR never reorders).
+SELECT_KEY = "dev/select"
+
+
+class ClosedLoopValidator:
+    """`validator(policy_params) -> {'dev/AR[95:75]', 'dev/OR', ...}` (host floats).
+
+    One jitted `vmap(rollout)` of the CarPLAN actor over fixed-size batches of
+    the dev set (the last batch padded and masked); compiled on first call.
+    """
+
+    def __init__(
+        self,
+        config: _config.ExperimentConfig,
+        dev: DevSet,
+        *,
+        batch_size: int = 16,
+        agents: str = "idm",
+    ):
+        self.dev = dev
+        self.n = int(dev.intention.shape[0])
+        self.batch_size = max(1, min(batch_size, self.n))
+        cfg = rollout.RolloutConfig(agents=agents)
+        self._fn = rollout.make_batched_rollout(
+            carplan_actor(config), cfg, params_in_axes=(None, 0)
+        )
+
+    def __call__(self, policy_params: Any) -> dict[str, float]:
+        from waymax_lite import evaluation  # noqa: PLC0415
+
+        bs, parts = self.batch_size, []
+        params = jax.tree.map(jnp.asarray, policy_params)
+        for lo in range(0, self.n, bs):
+            idx = np.minimum(np.arange(lo, lo + bs), self.n - 1)
+            take = lambda x, idx=idx: np.asarray(x)[idx]  # noqa: E731
+            states = jax.tree.map(take, self.dev.states)
+            inputs = jax.tree.map(take, self.dev.inputs)
+            keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(
+                jnp.asarray(idx)
+            )
+            m = self._fn((params, inputs), states, keys).metrics
+            real = min(bs, self.n - lo)
+            parts.append(
+                jax.tree.map(
+                    lambda x, r=real: np.asarray(x)[:r],
+                    (m.overlap, m.offroad, m.progress, m.valid),
+                )
+            )
+        ov, off, prog, valid = (np.concatenate(p) for p in zip(*parts, strict=True))
+        ep = evaluation.episode_results(ov, off, prog, valid)
+        agg = evaluation.aggregate(
+            {k: np.asarray(v) for k, v in ep.items()}, self.dev.intention
+        )
+        out = {
+            f"dev/{k}": float(agg[k])
+            for k in ("AR[95:75]", "OR", "CR", "PR", "mAR[95:75]")
+        }
+        out[SELECT_KEY] = out["dev/AR[95:75]"] - 1e-5 * out["dev/OR"]
+        return out
+
+
+def make_closed_loop_validator(
+    config: _config.ExperimentConfig,
+    num_scenes: int,
+    *,
+    batch_size: int = 16,
+    agents: str = "idm",
+    cache_dir: str | None = "",
+) -> ClosedLoopValidator:
+    """`dev_scenarios` + `ClosedLoopValidator` (what training calls)."""
+    dev = dev_scenarios(config, num_scenes, cache_dir=cache_dir)
+    return ClosedLoopValidator(config, dev, batch_size=batch_size, agents=agents)
+
+
+# ----------------------------------------------------------------------------
+# Failure breakdown of a CarPLAN evaluation.
+
+PLAN_CHECK_STEPS = 30  # the tracked plan's first 3 s are checked against the road
+
+
+def _first(flags: np.ndarray) -> int | None:
+    idx = np.flatnonzero(flags)
+    return int(idx[0]) if idx.size else None
+
+
+@functools.lru_cache(maxsize=4)
+def _plan_offroad_fn(steps: int):
+    from waymax_lite import geometry, metrics  # noqa: PLC0415
+
+    def fn(xy, yaw, length, width, roadgraph):
+        box = jnp.concatenate(
+            [
+                xy[:steps],
+                jnp.broadcast_to(length, (steps, 1)),
+                jnp.broadcast_to(width, (steps, 1)),
+                yaw[:steps, None],
+            ],
+            -1,
+        )
+        corners = geometry.box_corners(box)  # (steps, 4, 2)
+        off, has_edges = metrics._corners_offroad(
+            corners, jnp.zeros((steps,)), roadgraph
+        )
+        return off & has_edges
+
+    return jax.jit(fn)
+
+
+def failure_breakdown(
+    params: Any,
+    config: _config.ExperimentConfig,
+    scenarios: list[datatypes.SimulatorState],
+    result: runner.EvalResult,
+    *,
+    agents: str = "idm",
+    replan_every: int = 1,
+    batch_size: int = 16,
+) -> list[dict[str, Any]]:
+    """Per failed episode (offroad or collision) of `result`, what went wrong.
+
+    The failed scenarios are rolled out again (the rollout is deterministic)
+    recording the actor state, and at the onset (the first offroad or overlap
+    step) we read: the SDC's speed and the logged expert's speed, whether the
+    plan being tracked at that step itself leaves the road within its first 3 s
+    (its poses with the SDC's box against the road edges, the offroad metric's
+    test), and whether the selected candidate's reference line was on-route.
+
+    Returns:
+      One dict per failed episode: `index`, `scenario_id`, `offroad_step`,
+      `overlap_step` (simulation step t, None if it did not happen), `onset_step`,
+      `speed`, `log_speed` [m/s], `plan_offroad` (bool), `plan_offroad_s` (time
+      ahead of the first off-road plan pose, None when on the road), `on_route`.
+    """
+    ep = result.episodes
+    failed = [i for i in range(len(scenarios)) if ep["OR"][i] > 0 or ep["CR"][i] > 0]
+    if not failed:
+        return []
+    actor = carplan_actor(config, replan_every)
+    cfg = rollout.RolloutConfig(agents=agents, record_actor_state=True)
+    fn = rollout.make_batched_rollout(actor, cfg, params_in_axes=(None, 0))
+    params = jax.tree.map(jnp.asarray, params)
+    plan_off = _plan_offroad_fn(PLAN_CHECK_STEPS)
+    t0 = datatypes.CURRENT_INDEX
+    out_rows = []
+    for lo in range(0, len(failed), batch_size):
+        chunk = failed[lo : lo + batch_size]
+        ids = chunk + [chunk[-1]] * (batch_size - len(chunk))
+        host = [jax.tree.map(np.asarray, scenarios[i]) for i in ids]
+        states = jax.tree.map(lambda *xs: np.stack(xs), *host)
+        inputs = [jax.tree.map(np.asarray, scenario_inputs(h, config)) for h in host]
+        inputs = jax.tree.map(lambda *xs: np.stack(xs), *inputs)
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(
+            jnp.asarray(ids)
+        )
+        out = jax.tree.map(np.asarray, fn((params, inputs), states, keys))
+        m, acts = out.metrics, out.actor_states
+        for b, i in enumerate(chunk):
+            valid = m.valid[b]
+            off_s = _first((m.offroad[b] > 0) & valid)
+            ov_s = _first((m.overlap[b] > 0) & valid)
+            onset = min(s for s in (off_s, ov_s) if s is not None)
+            t = t0 + onset
+            sdc = int(np.argmax(host[b].object_metadata.is_sdc))
+            sim = out.final_state.sim_trajectory
+            log = host[b].log_trajectory
+            speed = float(np.hypot(sim.vel_x[b, sdc, t], sim.vel_y[b, sdc, t]))
+            log_speed = float(np.hypot(log.vel_x[sdc, t], log.vel_y[sdc, t]))
+            length, width = log.length[sdc, t0], log.width[sdc, t0]
+            poses_off = np.asarray(
+                plan_off(
+                    acts.plan.xy[b, onset],
+                    acts.plan.yaw[b, onset],
+                    length,
+                    width,
+                    host[b].roadgraph_points,
+                )
+            )
+            first_off = _first(poses_off)
+            out_rows.append(
+                {
+                    "index": int(i),
+                    "scenario_id": result.scenario_ids[i],
+                    "offroad_step": None if off_s is None else t0 + off_s,
+                    "overlap_step": None if ov_s is None else t0 + ov_s,
+                    "onset_step": t,
+                    "speed": round(speed, 3),
+                    "log_speed": round(log_speed, 3),
+                    "plan_offroad": first_off is not None,
+                    "plan_offroad_s": None
+                    if first_off is None
+                    else round((first_off + 1) * datatypes.DT, 1),
+                    "on_route": bool(acts.extra["on_route"][b, onset]),
+                }
+            )
+    return out_rows
+
+
+def failure_table(rows: list[dict[str, Any]], num_episodes: int, title: str) -> str:
+    """A markdown summary of `failure_breakdown` rows (offroad / collision)."""
+    lines = [
+        f"\n### Failure breakdown: {title}\n",
+        "| Failure | Episodes | % of all | median onset step | median speed "
+        "[m/s] | median speed / log | tracked plan leaves road (3 s) | selected "
+        "line on-route |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    groups = {
+        "offroad": [r for r in rows if r["offroad_step"] is not None],
+        "collision": [r for r in rows if r["overlap_step"] is not None],
+        "any": rows,
+    }
+    for name, rs in groups.items():
+        if not rs:
+            lines.append(f"| {name} | 0 | 0.0 | - | - | - | - | - |")
+            continue
+        onset = np.median([r["onset_step"] for r in rs])
+        speed = np.median([r["speed"] for r in rs])
+        ratio = np.median([r["speed"] / max(r["log_speed"], 0.1) for r in rs])
+        plan = 100.0 * np.mean([r["plan_offroad"] for r in rs])
+        route = 100.0 * np.mean([r["on_route"] for r in rs])
+        lines.append(
+            f"| {name} | {len(rs)} | {100.0 * len(rs) / max(num_episodes, 1):.1f} "
+            f"| {onset:.0f} | {speed:.2f} | {ratio:.2f} | {plan:.1f} % "
+            f"| {route:.1f} % |"
+        )
+    return "\n".join(lines) + "\n"

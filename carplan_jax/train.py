@@ -36,6 +36,9 @@ from jax.sharding import PartitionSpec as P
 from carplan_jax import checkpointing, data, optim, train_state
 
 DATA_SOURCES = ("synthetic", "shards", "womd")
+# With closed-loop validation the best checkpoint has the highest dev AR[95:75]
+# (ties: lower OR); see `evaluate.SELECT_KEY`.
+CLOSED_LOOP_SELECT = "dev/select"
 # Config sections whose change between a checkpoint and the current run breaks the
 # restored parameters or their meaning; other sections (train, optim, name) may
 # change on resume (e.g. more steps).
@@ -392,6 +395,8 @@ class Task:
         covering the fixed held-out set.
       export_params: `export_params(params) -> params` written by the export
         (the policy-only part).
+      closed_loop_fn: `closed_loop_fn(params) -> {'dev/AR[95:75]', ...}` host
+        floats (closed-loop validation on `synthetic-dev`), or None.
     """
 
     init_params: Callable[[jax.Array], Any]
@@ -400,6 +405,7 @@ class Task:
     train_batches: Callable[[int], Iterator[Any]]
     eval_batches: Callable[[], Iterable[tuple[Any, np.ndarray]]] | None
     export_params: Callable[[Any], Any] = lambda params: params
+    closed_loop_fn: Callable[[Any], dict[str, float]] | None = None
 
 
 def open_loop_metrics(params: Any, batch: Any, config: Any) -> dict[str, Any]:
@@ -504,7 +510,27 @@ def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
         loss, metrics = losses.compute_loss(params, batch, key, config)
         return loss, {k: v for k, v in metrics.items() if k != "loss"}
 
+    closed_loop_fn = None
+    if tcfg.closed_loop_every > 0 and tcfg.closed_loop_scenes > 0:
+        validator = None
+
+        def closed_loop_fn(params):
+            # Built on first use (dev scenes cached on disk), not at start-up.
+            nonlocal validator
+            from carplan_jax import evaluate  # noqa: PLC0415
+
+            if validator is None:
+                validator = evaluate.make_closed_loop_validator(
+                    config,
+                    tcfg.closed_loop_scenes,
+                    batch_size=tcfg.closed_loop_batch_size,
+                    agents=tcfg.closed_loop_agents,
+                    cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
+                )
+            return validator(jax.device_get(params["policy"]))
+
     return Task(
+        closed_loop_fn=closed_loop_fn,
         init_params=lambda key: policy.init_train(key, config),
         loss_fn=loss_fn,
         eval_fn=lambda params, batch: open_loop_metrics(params, batch, config),
@@ -645,12 +671,15 @@ def train(
     if task.eval_fn is not None and task.eval_batches is not None:
         eval_step = jax.jit(task.eval_fn, in_shardings=(rep, batch_sharding(mesh)))
 
+    best_metric, best_mode = tcfg.best_metric, "min"
+    if task.closed_loop_fn is not None and tcfg.closed_loop_every > 0:
+        best_metric, best_mode = CLOSED_LOOP_SELECT, "max"
     manager = checkpointing.open_manager(
         workdir / "checkpoints",
         keep_last=tcfg.keep_last,
         keep_best=tcfg.keep_best,
-        best_metric=tcfg.best_metric,
-        best_mode="min",
+        best_metric=best_metric,
+        best_mode=best_mode,
     )
     try:
         return _run(
@@ -755,11 +784,25 @@ def _run(
         )
         last_saved = step_no
 
-    def validate(step_no: int) -> dict[str, float]:
-        if eval_step is None:
+    closed_loop = task.closed_loop_fn is not None and tcfg.closed_loop_every > 0
+
+    def validate(step_no: int, with_closed_loop: bool = False) -> dict[str, float]:
+        if eval_step is None and not with_closed_loop:
             return {}
         t0 = time.perf_counter()
-        val = evaluate(eval_step, state.params, task.eval_batches(), mesh)
+        val = {}
+        if eval_step is not None:
+            val = evaluate(eval_step, state.params, task.eval_batches(), mesh)
+        if with_closed_loop:
+            t1 = time.perf_counter()
+            val.update(task.closed_loop_fn(state.params))
+            val["dev/time_s"] = time.perf_counter() - t1
+            if bar is not None:
+                bar.write(
+                    f"step {step_no}: dev AR[95:75] {val['dev/AR[95:75]']:.2f} "
+                    f"OR {val['dev/OR']:.1f} CR {val['dev/CR']:.1f} "
+                    f"PR {val['dev/PR']:.1f}"
+                )
         if log is not None:
             log.write(
                 {
@@ -832,13 +875,15 @@ def _run(
                 window, window_n, window_t0 = {}, 0, time.perf_counter()
             if bar is not None:
                 bar.update(1)
-            val_now = tcfg.eval_every and step % tcfg.eval_every == 0
+            cl_now = closed_loop and step % tcfg.closed_loop_every == 0
+            val_now = (tcfg.eval_every and step % tcfg.eval_every == 0) or cl_now
             if val_now and step < end:
-                last_val = validate(step)
-            if tcfg.ckpt_every and step % tcfg.ckpt_every == 0 and step < end:
+                last_val = validate(step, cl_now)
+            ckpt_now = tcfg.ckpt_every and step % tcfg.ckpt_every == 0
+            if (ckpt_now or cl_now) and step < end:
                 save(step, last_val if val_now else None)
         if step > start_step or last_saved != step:
-            last_val = validate(step) or last_val
+            last_val = validate(step, closed_loop) or last_val
             save(step, last_val or None)
     finally:
         prefetcher.close()

@@ -1,0 +1,138 @@
+"""Closed-loop validation on synthetic-dev, the log_plan policy, failure breakdown."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from carplan_jax import checkpointing, evaluate, policy, train
+from waymax_lite import synthetic
+
+TINY = train.load_config("tiny", [])
+
+
+@functools.cache
+def _params():
+    return jax.device_get(policy.init_train(jax.random.key(0), TINY)["policy"])
+
+
+@functools.cache
+def _dev(n=2):
+    return evaluate.dev_scenarios(TINY, n, cache_dir=None)
+
+
+def _unstack(batched, n):
+    return [jax.tree.map(lambda x, i=i: np.asarray(x)[i], batched) for i in range(n)]
+
+
+def test_log_plan_drives_like_the_log():
+    scenes = [synthetic.generate_scenario("synthetic-val", k)[0] for k in range(2)]
+    res = evaluate.evaluate_baseline("log_plan", scenes, batch_size=2, progress=False)
+    # The logged future tracked by the controller: no offroad, no collision.
+    assert res.summary["OR"] == 0.0 and res.summary["CR"] == 0.0
+    assert res.summary["AR[95:75]"] > 50.0
+    stationary = evaluate.evaluate_baseline(
+        "stationary", scenes, batch_size=2, progress=False
+    )
+    assert res.summary["PR"] > stationary.summary["PR"] + 50.0
+
+
+def test_closed_loop_validator_matches_the_eval_harness():
+    dev = _dev()
+    val = evaluate.ClosedLoopValidator(TINY, dev, batch_size=4)
+    out = val(_params())
+    keys = {"dev/AR[95:75]", "dev/OR", "dev/CR", "dev/PR", "dev/mAR[95:75]"}
+    assert keys | {evaluate.SELECT_KEY} == set(out)
+    # The same numbers as `carplan eval`'s harness on the same scenes.
+    ref = evaluate.evaluate_carplan(
+        _params(), TINY, _unstack(dev.states, 2), batch_size=2, progress=False
+    )
+    for k in keys:
+        assert out[k] == pytest.approx(ref.summary[k[len("dev/") :]], abs=1e-6), k
+    assert out[evaluate.SELECT_KEY] == pytest.approx(
+        out["dev/AR[95:75]"] - 1e-5 * out["dev/OR"]
+    )
+
+
+def test_dev_scenes_are_cached_and_from_the_dev_split(tmp_path, monkeypatch):
+    a = evaluate.dev_scenarios(TINY, 2, cache_dir=str(tmp_path))
+    ids = [
+        bytes(np.asarray(s)).rstrip(b"\0").decode()
+        for s in np.asarray(a.states.scenario_id)
+    ]
+    assert all(i.startswith("sd-") for i in ids), ids
+
+    def boom(*args, **kwargs):
+        raise AssertionError("dev scenes regenerated instead of read from the cache")
+
+    monkeypatch.setattr(synthetic, "generate_scenario", boom)
+    b = evaluate.dev_scenarios(TINY, 2, cache_dir=str(tmp_path))
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_plan_check_flags_a_plan_that_leaves_the_road():
+    state = synthetic.generate_scenario("synthetic-val", 0)[0]
+    log = state.log_trajectory
+    sdc = int(np.argmax(state.object_metadata.is_sdc))
+    xy = jnp.stack([log.x[sdc, 11:91], log.y[sdc, 11:91]], -1)
+    yaw = log.yaw[sdc, 11:91]
+    fn = evaluate._plan_offroad_fn(evaluate.PLAN_CHECK_STEPS)
+    args = (log.length[sdc, 10], log.width[sdc, 10], state.roadgraph_points)
+    assert not np.asarray(fn(xy, yaw, *args)).any()  # the expert stays on the road
+    far = xy + jnp.array([300.0, 300.0])  # far outside the map
+    assert np.asarray(fn(far, yaw, *args)).all()
+
+
+def test_failure_breakdown_rows_match_the_failed_episodes():
+    dev = _dev()
+    scenes = _unstack(dev.states, 2)
+    res = evaluate.evaluate_carplan(
+        _params(), TINY, scenes, batch_size=2, progress=False
+    )
+    rows = evaluate.failure_breakdown(_params(), TINY, scenes, res, batch_size=2)
+    failed = [i for i in range(2) if res.episodes["OR"][i] or res.episodes["CR"][i]]
+    assert [r["index"] for r in rows] == failed
+    for r in rows:
+        steps = [s for s in (r["offroad_step"], r["overlap_step"]) if s is not None]
+        assert r["onset_step"] == min(steps) and 10 <= r["onset_step"] < 90
+        assert r["speed"] >= 0 and isinstance(r["plan_offroad"], bool)
+    table = evaluate.failure_table(rows, 2, "tiny")
+    assert "| any |" in table and "offroad" in table
+
+
+def test_training_keeps_the_best_closed_loop_checkpoint(tmp_path):
+    from test_train import ToyConfig, toy_task  # noqa: PLC0415
+
+    # A fake closed-loop score that peaks at step 4 (then gets worse).
+    ar = {4: 80.0, 8: 60.0, 12: 60.0}
+    calls = []
+
+    def closed_loop_fn(params):
+        step = 4 * (len(calls) + 1)
+        calls.append(step)
+        return {
+            "dev/AR[95:75]": ar[step],
+            "dev/OR": 1.0,
+            evaluate.SELECT_KEY: ar[step] - 1e-5,
+        }
+
+    cfg = ToyConfig()
+    cfg = dataclasses.replace(
+        cfg,
+        train=dataclasses.replace(
+            cfg.train, closed_loop_every=4, eval_every=0, ckpt_every=0, keep_last=1
+        ),
+    )
+    task = dataclasses.replace(toy_task(cfg), closed_loop_fn=closed_loop_fn)
+    train.train(cfg, tmp_path, task=task, progress=False)
+    assert calls == [4, 8, 12]
+    with checkpointing.open_manager(tmp_path / "checkpoints", read_only=True) as m:
+        steps = checkpointing.all_steps(m)
+        assert 4 in steps  # kept: the best closed-loop AR, though not the latest
+        assert checkpointing.best_step(m, evaluate.SELECT_KEY, "max") == 4
