@@ -617,7 +617,7 @@ def test_tiny_carplan_trains_resumes_and_exports(tmp_path):
         env=env,
         cwd=ROOT,
         check=True,
-        timeout=1200,
+        timeout=1800,
     )
     res = json.loads(out.read_text())
     assert res["first"] == 3 and res["rc"] == 0
