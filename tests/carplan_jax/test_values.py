@@ -156,6 +156,15 @@ def _batch(item, s_star):
     return jax.tree.map(lambda x: x[None], item)
 
 
+def test_target_mode_bins_are_line_length_over_modes(tiny_item, tiny_cfg):
+    # tiny: 12 points x 4 m = 48 m, 3 modes -> bins [0, 16), [16, 32), [32, 48).
+    cases = ((-3.0, 0), (15.9, 0), (16.1, 1), (30.0, 1), (31.9, 1), (32.1, 2))
+    for s_star, k in cases + ((100.0, 2),):
+        batch = _batch(tiny_item, s_star)
+        _, k_star, _ = L.target_mode(batch.targets, batch.features, tiny_cfg)
+        assert int(k_star[0]) == k, (s_star, int(k_star[0]), k)
+
+
 def _collapsed_router(cfg):
     """Every query puts 0.5 on experts 0 and 1 and selects them."""
     m, fc = cfg.model, cfg.features
