@@ -104,18 +104,39 @@ def main():
 
 def _windows(args, cfg) -> dict:
     """Samples/s of several windows per episode (single process)."""
+    from carplan_jax import config as _config  # noqa: PLC0415
+    from carplan_jax import data  # noqa: PLC0415
+
     n = max(args.num // 4, 2)
-    t0, samples = time.perf_counter(), 0
+    t0, c0, flats = time.perf_counter(), time.process_time(), []
     for k in range(n):
         try:
-            samples += len(
-                S.generate_windows(args.split, 5000 + k, cfg, args.windows, args.stride)
+            res = S.generate_windows(
+                args.split, 5000 + k, cfg, args.windows, args.stride
             )
+            flats += [f for f, _ in res]
         except S.GenerationError:
             pass
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    samples = len(flats)
+    # Steady-state feature cost (compiled once before timing).
+    states = [S.state_from_flat(f) for f in flats]
+    builder = data.SampleBuilder(
+        _config.load_config(args.config).features, fixed_chunk=True
+    )
+    builder(states[:1])
+    c1 = time.process_time()
+    builder(states)
+    feat = (time.process_time() - c1) / max(samples, 1)
+    per = cpu / max(samples, 1) + feat
     return dict(
+        feature_cpu_ms_per_sample=round(1000 * feat, 1),
+        projected_hours_for_target_steady=round(
+            args.target * per / max(args.workers, 1) / 3600, 2
+        ),
         windows_per_episode=args.windows,
+        cpu_ms_per_sample=round(1000 * cpu / max(samples, 1), 1),
         stride_steps=args.stride,
         episodes=n,
         accepted_windows_per_episode=round(samples / n, 2),
@@ -134,8 +155,15 @@ def _store(args) -> dict:
     # As many samples as `store_scenes` episodes give, one shard per worker-job.
     per_shard = max(args.store_scenes // max(args.workers, 1), 1)
     target = args.store_scenes * args.windows * 8 // 10
+    import resource  # noqa: PLC0415
+
+    def cpu_s():
+        own = resource.getrusage(resource.RUSAGE_SELF)
+        kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
     with tempfile.TemporaryDirectory() as root:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_s()
         store = data.write_sample_store(
             root,
             target,
@@ -147,6 +175,7 @@ def _store(args) -> dict:
             progress=False,
         )
         wall = time.perf_counter() - t0
+        cpu = cpu_s() - c0
         written = sum(store.counts)
         nbytes = sum(
             f.stat().st_size for f in __import__("pathlib").Path(store.root).rglob("*")
@@ -158,6 +187,13 @@ def _store(args) -> dict:
         samples_written=written,
         wall_s=round(wall, 1),
         samples_per_s=round(rate, 2),
+        # CPU seconds per sample (all processes; start-up and compilation
+        # included): on an otherwise idle machine the writer is CPU-bound, so
+        # the target takes about target * cpu_s_per_sample / workers.
+        cpu_s_per_sample=round(cpu / max(written, 1), 3),
+        projected_hours_cpu_bound=round(
+            args.target * cpu / max(written, 1) / max(args.workers, 1) / 3600, 2
+        ),
         bytes_per_sample=round(nbytes / max(written, 1)),
         target_samples=args.target,
         projected_hours_for_target=round(args.target / rate / 3600, 2),
