@@ -10,6 +10,13 @@ import pytest
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+# Most of the suite's time is XLA compiling the same tiny model in several
+# processes (xdist workers, resume / multi-device children): share the compiled
+# programs through JAX's persistent cache (children inherit the variables).
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", str(ROOT / ".pytest_cache" / "xla-cache")
+)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 WOMD_DIR = ROOT.parent / "shared" / "data" / "womd"
 WOMD_EXAMPLE = WOMD_DIR / "motion_data_one_example.tfrecord"
 WOMD_SCENARIO = WOMD_DIR / "motion_data_one_scenario.tfrecord"

@@ -48,7 +48,7 @@ def test_permutation_invariance(plan_fn, tiny_params, tiny_item):
         **{
             k: getattr(f, k)[pm]
             for k in ("map_pos", "map_vec", "map_valid", "map_type", "map_center")
-            + ("map_tl",)
+            + ("map_tl", "map_on_route")
         },
     )
     _close(plan_fn(tiny_params["policy"], f), plan_fn(tiny_params["policy"], g))
@@ -69,6 +69,7 @@ def test_padding_invariance(plan_fn, tiny_params, tiny_item):
     g = g.replace(agent_index=_pad(f.agent_index, 3, -1))
     for k in ("map_pos", "map_vec", "map_type", "map_center", "map_tl"):
         g = g.replace(**{k: _pad(getattr(g, k), 2, 3)})
+    g = g.replace(map_on_route=_pad(f.map_on_route, 2, True))
     g = g.replace(map_valid=_pad(f.map_valid, 2, False))
     # Padded points inside a valid piece are ignored too.
     g = g.replace(
