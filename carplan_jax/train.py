@@ -482,21 +482,11 @@ def _expert_load(out: Any, ones: jax.Array) -> dict[str, Any]:
     share = counts / jnp.maximum(counts.sum(-1, keepdims=True), 1.0) * e
     ent = -jnp.sum(probs * jnp.log(jnp.maximum(probs, 1e-9)), -1)  # [B,L,R,K]
     ent = jnp.sum(ent * tok[..., 0]) / jnp.maximum(tok.sum() * probs.shape[1], 1.0)
-    # Renormalised weight of the second-ranked selected expert (0 with top-1).
-    w_sel = probs * sel
-    top2 = jax.lax.top_k(w_sel, min(2, e))[0]
-    second = (
-        top2[..., 1] / jnp.maximum(w_sel.sum(-1), 1e-9) if e >= 2 else top2[..., 0] * 0
-    )
-    second = jnp.sum(second * tok[..., 0]) / jnp.maximum(
-        tok.sum() * probs.shape[1], 1.0
-    )
     b = ones.shape
     out = {
         "moe_load_max": (jnp.broadcast_to(share.max(-1).mean(), b), ones),
         "moe_load_min": (jnp.broadcast_to(share.min(-1).mean(), b), ones),
         "moe_entropy": (jnp.broadcast_to(ent, b), ones),
-        "moe_second_weight": (jnp.broadcast_to(second, b), ones),
     }
     # Per layer: the least-used expert's share of uniform load (1 = uniform).
     for layer in range(share.shape[0]):
