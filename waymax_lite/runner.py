@@ -10,6 +10,7 @@ the LatentDriver protocol (`evaluation.episode_results`) and aggregates
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 from collections.abc import Iterable, Iterator
 from typing import Any
@@ -18,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from waymax_lite import agents, datatypes, dynamics, evaluation, rollout
+from waymax_lite import agents, datatypes, dynamics, evaluation, nuplan, rollout
 
 BUILTIN_POLICIES = ("log", "expert", "constant_velocity", "stationary")
 
@@ -106,6 +107,14 @@ def _intention(state: datatypes.SimulatorState) -> int:
     return int(evaluation.intention_class(xy, log.yaw[sdc], log.valid[sdc]))
 
 
+@functools.lru_cache(maxsize=8)
+def _nuplan_scorer(num_steps: int):
+    """jit(vmap) of `nuplan.episode_scores` over a batch of final states."""
+    return jax.jit(
+        jax.vmap(lambda s: nuplan.episode_scores(s, datatypes.CURRENT_INDEX, num_steps))
+    )
+
+
 def evaluate_policy(
     scenarios: Iterable[datatypes.SimulatorState],
     sdc_actor: agents.Actor,
@@ -117,6 +126,7 @@ def evaluate_policy(
     total: int | None = None,
     description: str = "eval",
     scenario_params_fn: Any = None,
+    nuplan_score: bool = True,
 ) -> EvalResult:
     """Rolls out `sdc_actor` on every scenario and scores the episodes.
 
@@ -133,6 +143,9 @@ def evaluate_policy(
       scenario_params_fn: optional host function `state -> pytree` computed once
         per scenario (e.g. reference lines); the actor then receives
         `(params, per_scenario)` with the per-scenario part batched.
+      nuplan_score: also score every episode with nuPlan's CLS
+        (`nuplan.episode_scores`): per-episode terms in `episodes`, their means
+        (x100) in `summary` (`CLS`, and `cls_terms`).
 
     Returns:
       An `EvalResult`.
@@ -143,6 +156,8 @@ def evaluate_policy(
 
     in_axes = None if scenario_params_fn is None else (None, 0)
     fn = rollout.make_batched_rollout(sdc_actor, config, params_in_axes=in_axes)
+    score_fn = _nuplan_scorer(config.num_steps) if nuplan_score else None
+    scores: list[dict[str, np.ndarray]] = []
     sharding = batch_sharding(batch_size)
     base = jax.random.key(seed)
     per_step: dict[str, list[np.ndarray]] = {}
@@ -172,6 +187,9 @@ def evaluate_policy(
         m = jax.tree.map(lambda x, n=num_real: np.asarray(x)[:n], out.metrics)
         for name in ("overlap", "offroad", "progress", "valid", "route_progress"):
             per_step.setdefault(name, []).append(getattr(m, name))
+        if score_fn is not None:
+            sc = jax.device_get(score_fn(out.final_state))
+            scores.append({k: np.asarray(v)[:num_real] for k, v in sc.items()})
         for i in range(num_real):
             one = jax.tree.map(lambda x, i=i: x[i], batch)
             intentions.append(_intention(one))
@@ -191,6 +209,12 @@ def evaluate_policy(
     episodes["intention"] = intention
     episodes["route_progress"] = steps["route_progress"][:, -1]
     summary = evaluation.aggregate(episodes, intention)
+    if scores:
+        for k in scores[0]:
+            episodes[k] = np.concatenate([sc[k] for sc in scores])
+        cls = nuplan.aggregate(episodes)
+        summary[nuplan.CLS_KEY] = cls.pop(nuplan.CLS_KEY)
+        summary["cls_terms"] = cls
     return EvalResult(
         episodes=episodes,
         summary=summary,

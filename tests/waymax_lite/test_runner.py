@@ -61,3 +61,32 @@ def test_summary_aggregates_the_mixed_outcomes(result):
     assert s["OR"] == pytest.approx(25.0)
     assert s["AR[95:75]"] == pytest.approx(50.0)
     assert result.scenario_steps == len(SCENES) * rollout.RolloutConfig().num_steps
+
+
+def test_nuplan_scores_follow_the_outcomes(result):
+    from waymax_lite import nuplan
+
+    cls = result.episodes[nuplan.CLS_KEY]
+    # Crash into a stopped car: at fault -> 0; the offroad scene's box crosses the
+    # kerb by 1 m (> 0.3 m) -> DAC 0; the clean scenes keep NAC and DAC.
+    np.testing.assert_array_equal(result.episodes[nuplan.NAC], [1.0, 0.0, 1.0, 1.0])
+    np.testing.assert_array_equal(result.episodes[nuplan.DAC], [1.0, 1.0, 0.0, 1.0])
+    assert cls[1] == 0.0 and cls[2] == 0.0
+    assert cls[0] > 0.5 and cls[3] > 0.5
+    assert result.summary[nuplan.CLS_KEY] == pytest.approx(100 * np.mean(cls))
+    assert set(result.summary["cls_terms"]) == set(nuplan.TERM_KEYS)
+
+
+def test_nuplan_score_can_be_turned_off():
+    from waymax_lite import nuplan
+
+    states = [straight_road_scene(scenario_id=n, **kw) for n, kw in SCENES[:1]]
+    res = runner.evaluate_policy(
+        states,
+        runner.builtin_sdc_actor("log"),
+        rollout.RolloutConfig(agents="log"),
+        batch_size=1,
+        progress=False,
+        nuplan_score=False,
+    )
+    assert nuplan.CLS_KEY not in res.episodes and nuplan.CLS_KEY not in res.summary
