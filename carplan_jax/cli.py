@@ -17,7 +17,7 @@ import time
 import jax
 import numpy as np
 
-from waymax_lite import datatypes, evaluation
+from waymax_lite import datatypes, results
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "carplan_cpu"
@@ -33,8 +33,7 @@ def _modes(agents: str) -> list[str]:
     return ["idm", "log"] if agents == "both" else [agents]
 
 
-def _label(name: str, mode: str) -> str:
-    return f"{name} ({'reactive' if mode == 'idm' else 'non-reactive'})"
+_label = results.run_label
 
 
 def render_episode_gif(
@@ -117,7 +116,7 @@ def run_eval(args: argparse.Namespace) -> int:
         return 1
     out_dir = pathlib.Path(args.out or pathlib.Path(args.checkpoint) / "eval")
     baselines = [b for b in args.baselines.split(",") if b]
-    rows, records, breakdowns = {}, [], []
+    records, breakdowns = [], []
     for mode in _modes(args.agents):
         for name in baselines:
             res = evaluate.evaluate_baseline(
@@ -129,8 +128,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 progress=not args.quiet,
                 total=len(scenarios),
             )
-            rows[_label(name, mode)] = res.summary
-            records.append(evaluate.result_record(name, mode, res))
+            records.append(results.run_record(name, mode, res))
         res = evaluate.evaluate_carplan(
             params,
             config,
@@ -142,8 +140,7 @@ def run_eval(args: argparse.Namespace) -> int:
             total=len(scenarios),
             description=f"carplan/{mode}",
         )
-        rows[_label("CarPLAN", mode)] = res.summary
-        record = evaluate.result_record("CarPLAN", mode, res)
+        extra = {}
         if not args.no_breakdown:
             fails = evaluate.failure_breakdown(
                 params,
@@ -154,15 +151,28 @@ def run_eval(args: argparse.Namespace) -> int:
                 replan_every=args.replan_every,
                 batch_size=args.batch_size,
             )
-            record["failures"] = fails
+            extra["failures"] = fails
             breakdowns.append(
                 evaluate.failure_table(fails, len(scenarios), _label("CarPLAN", mode))
             )
-        records.append(record)
+        records.append(results.run_record("CarPLAN", mode, res, extra=extra))
         carplan_result = res
-    table = evaluation.results_table(rows) + "".join(breakdowns)
-    print(table)
-    evaluate.write_results(records, table, out_dir)
+    payload = results.results_payload(
+        records,
+        command="carplan eval",
+        data=args.data,
+        num=args.num,
+        meta={
+            "checkpoint": str(args.checkpoint),
+            "replan_every": args.replan_every,
+            "batch_size": args.batch_size,
+        },
+    )
+    appendix = "".join(breakdowns)
+    print(results.results_markdown(payload) + appendix)
+    json_path, md_path = results.write_results(
+        out_dir / "results.json", payload, appendix=appendix
+    )
     gifs = []
     if args.gifs > 0:
         for i, why in _pick_gif_scenes(
@@ -180,10 +190,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 title=f"{sid} {why}",
             )
             gifs.append(str(path))
-    print(
-        f"wrote {out_dir / 'results.json'}, {out_dir / 'results.md'}"
-        + (f" and {len(gifs)} GIFs" if gifs else "")
-    )
+    print(f"wrote {json_path}, {md_path}" + (f" and {len(gifs)} GIFs" if gifs else ""))
     return 0
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import pathlib
 from collections.abc import Iterable
 from typing import Any
@@ -231,34 +230,6 @@ def evaluate_baseline(
         total=total,
         description=f"{name}/{agents}",
     )
-
-
-def result_record(name: str, agents: str, result: runner.EvalResult) -> dict:
-    """A JSON-friendly record of one evaluation run."""
-    from waymax_lite import evaluation
-
-    return {
-        "name": name,
-        "agents": agents,
-        "protocol": result.protocol,
-        "summary": evaluation.to_json(result.summary),
-        "num_scenarios": len(result.scenario_ids),
-        "seconds": round(result.seconds, 2),
-        "scenario_steps_per_s": round(
-            result.scenario_steps / max(result.seconds, 1e-9), 1
-        ),
-        "per_scenario": {
-            "scenario_id": result.scenario_ids,
-            **{k: np.asarray(v).tolist() for k, v in result.episodes.items()},
-        },
-    }
-
-
-def write_results(records: list[dict], table: str, out_dir: pathlib.Path) -> None:
-    """Writes `results.json` and `results.md` into `out_dir`."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "results.json").write_text(json.dumps(records, indent=2))
-    (out_dir / "results.md").write_text(table)
 
 
 # ----------------------------------------------------------------------------

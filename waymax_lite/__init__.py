@@ -4,7 +4,8 @@ Modules (import them, not names): `datatypes` (the state pytrees), `geometry`,
 `config` (dataset capacities), `io` (WOMD readers without TensorFlow, shards),
 `dynamics`, `simulator` (reset/step), `agents` (sim agents and SDC actors),
 `metrics`, `evaluation` (LatentDriver episode aggregation), `rollout` (the scan),
-`runner` (batched evaluation), `controller` (plan tracking), `viz` (pictures),
+`runner` (batched evaluation), `results` (the results files of both eval
+commands), `controller` (plan tracking), `viz` (pictures),
 `synthetic` (the embedded procedural dataset, imported on demand).
 """
 
@@ -18,6 +19,7 @@ from waymax_lite import (
     geometry,
     io,
     metrics,
+    results,
     rollout,
     runner,
     simulator,
@@ -54,6 +56,7 @@ __all__ = [
     "geometry",
     "io",
     "metrics",
+    "results",
     "rollout",
     "runner",
     "simulator",

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 import pathlib
 import sys
 import time
@@ -62,7 +61,7 @@ def _count(data: str, num: int | None) -> int | None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from waymax_lite import evaluation, rollout, runner
+    from waymax_lite import results, rollout, runner
 
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     for p in policies:
@@ -77,8 +76,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         source = lambda: iter(cached)
     else:
         source = lambda: iter_scenarios(args.data, args.num)
-    rows = {}
-    payload = {"data": args.data, "num": args.num, "compat": args.compat, "runs": []}
+    records = []
     for mode in modes:
         cfg = rollout.RolloutConfig(agents=mode, compat=args.compat)
         for policy in policies:
@@ -91,31 +89,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 total=_count(args.data, args.num),
                 description=f"{policy}/{mode}",
             )
-            name = f"{policy} ({'reactive' if mode == 'idm' else 'non-reactive'})"
-            rows[name] = result.summary
-            payload["runs"].append(
-                {
-                    "policy": policy,
-                    "agents": mode,
-                    "compat": args.compat,
-                    "protocol": result.protocol,
-                    "summary": evaluation.to_json(result.summary),
-                    "num_scenarios": len(result.scenario_ids),
-                    "seconds": round(result.seconds, 3),
-                    "scenario_steps_per_s": round(
-                        result.scenario_steps / max(result.seconds, 1e-9), 1
-                    ),
-                    "scenario_ids": result.scenario_ids,
-                }
-            )
-    table = evaluation.results_table(rows) + f"\nProtocol: compat={args.compat}\n"
-    print(table)
+            records.append(results.run_record(policy, mode, result))
+    payload = results.results_payload(
+        records,
+        command="waymax-lite eval",
+        data=args.data,
+        num=args.num,
+        compat=args.compat,
+        meta={"batch_size": args.batch_size},
+    )
+    print(results.results_markdown(payload))
     if args.out:
-        out = pathlib.Path(args.out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(payload, indent=2))
-        out.with_suffix(".md").write_text(table + "\n")
-        print(f"wrote {out} and {out.with_suffix('.md')}")
+        json_path, md_path = results.write_results(args.out, payload)
+        print(f"wrote {json_path} and {md_path}")
     return 0
 
 

@@ -10,7 +10,8 @@ import pytest
 
 from carplan_jax import checkpointing, cli, evaluate, policy
 from carplan_jax import config as _config
-from waymax_lite import datatypes, rollout, synthetic
+from waymax_lite import cli as wl_cli
+from waymax_lite import datatypes, results, rollout, synthetic
 
 SYN = synthetic.SyntheticConfig()
 
@@ -78,10 +79,32 @@ def test_eval_command_writes_results_and_gif(tmp_path, tiny, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     assert "| CarPLAN (reactive) |" in text and "| stationary (reactive) |" in text
-    records = json.loads((out / "results.json").read_text())
+    payload = json.loads((out / "results.json").read_text())
+    records = payload["runs"]
     assert [r["name"] for r in records] == ["stationary", "CarPLAN"]
     assert len(records[1]["per_scenario"]["scenario_id"]) == 2
+    assert isinstance(records[1]["extra"]["failures"], list)
+    md = (out / "results.md").read_text()
+    assert md.startswith("| Model | mAR[95:75] | AR[95:75] | OR | CR | PR |")
+    assert "Protocol: compat=latentdriver" in md and "Failure breakdown" in md
     assert list(out.glob("*.gif"))
+    # `waymax-lite eval` on the same scenes writes the same schema: the same
+    # top-level keys, record keys and per-scenario keys.
+    wl_out = tmp_path / "wl" / "results.json"
+    wl_args = ["eval", "--data", "synthetic-val", "--num", "2", "--quiet"]
+    wl_args += ["--policies", "stationary", "--batch-size", "2", "--out", str(wl_out)]
+    assert wl_cli.main(wl_args) == 0
+    wl = json.loads(wl_out.read_text())
+    assert wl["schema"] == payload["schema"] == results.SCHEMA
+    assert list(wl) == list(payload) == list(results.TOP_LEVEL_KEYS)
+    assert (wl["command"], payload["command"]) == ("waymax-lite eval", "carplan eval")
+    for record in records + wl["runs"]:
+        assert list(record) == list(results.RECORD_KEYS)
+    assert list(wl["runs"][0]["per_scenario"]) == list(records[0]["per_scenario"])
+    # Same scenes, policy and protocol: the same per-scenario results.
+    for key in ("name", "label", "agents", "protocol", "summary", "per_scenario"):
+        assert wl["runs"][0][key] == records[0][key], key
+    assert results.read_results(out / "results.json") == payload
 
 
 def test_load_checkpoint_errors(tmp_path):
