@@ -13,7 +13,15 @@ from carplan_jax import config, features, losses, policy, reference_lines, types
 from carplan_jax.config import ExperimentConfig, load_config
 from carplan_jax.types import Features, PlannerOutput
 
-_LAZY = ("baselines", "checkpointing", "data", "evaluate", "optim", "train")
+_LAZY = (
+    "baselines",
+    "checkpointing",
+    "data",
+    "evaluate",
+    "optim",
+    "postprocess",
+    "train",
+)
 
 __all__ = [
     "ExperimentConfig",

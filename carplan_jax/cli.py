@@ -4,6 +4,7 @@ carplan train --config cpu --workdir runs/cpu [--set k=v] [--steps N]
 carplan eval --checkpoint runs/cpu --data synthetic-val [--num N]
              [--agents idm|log|both] [--replan-every 1] [--out runs/cpu/eval]
              [--no-breakdown]   # results.md ends with a failure breakdown
+             [--post-process off|on|both]  # hybrid rule-based candidate selection
 carplan demo [--out runs/demo]          # the README's main job, no download
 """
 
@@ -17,7 +18,7 @@ import time
 import jax
 import numpy as np
 
-from waymax_lite import datatypes, results
+from waymax_lite import datatypes, nuplan, results
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "carplan_cpu"
@@ -106,6 +107,14 @@ def _pick_gif_scenes(
     return picks
 
 
+def _post_process_modes(flag: str) -> list:
+    """`--post-process off|on|both` -> the PostProcessConfigs to run (None = off)."""
+    from carplan_jax import postprocess
+
+    on = postprocess.PostProcessConfig()
+    return {"off": [None], "on": [on], "both": [None, on]}[flag]
+
+
 def run_eval(args: argparse.Namespace) -> int:
     from carplan_jax import evaluate
 
@@ -117,6 +126,7 @@ def run_eval(args: argparse.Namespace) -> int:
     out_dir = pathlib.Path(args.out or pathlib.Path(args.checkpoint) / "eval")
     baselines = [b for b in args.baselines.split(",") if b]
     records, breakdowns = [], []
+    carplan_result = None
     for mode in _modes(args.agents):
         for name in baselines:
             res = evaluate.evaluate_baseline(
@@ -129,34 +139,39 @@ def run_eval(args: argparse.Namespace) -> int:
                 total=len(scenarios),
             )
             records.append(results.run_record(name, mode, res))
-        res = evaluate.evaluate_carplan(
-            params,
-            config,
-            scenarios,
-            agents=mode,
-            replan_every=args.replan_every,
-            batch_size=args.batch_size,
-            progress=not args.quiet,
-            total=len(scenarios),
-            description=f"carplan/{mode}",
-        )
-        extra = {}
-        if not args.no_breakdown:
-            fails = evaluate.failure_breakdown(
+        for pp in _post_process_modes(args.post_process):
+            name = "CarPLAN" if pp is None else "CarPLAN + post-processing"
+            res = evaluate.evaluate_carplan(
                 params,
                 config,
                 scenarios,
-                res,
                 agents=mode,
                 replan_every=args.replan_every,
                 batch_size=args.batch_size,
+                progress=not args.quiet,
+                total=len(scenarios),
+                description=f"{name}/{mode}",
+                post_process=pp,
             )
-            extra["failures"] = fails
-            breakdowns.append(
-                evaluate.failure_table(fails, len(scenarios), _label("CarPLAN", mode))
-            )
-        records.append(results.run_record("CarPLAN", mode, res, extra=extra))
-        carplan_result = res
+            extra = {}
+            if not args.no_breakdown:
+                fails = evaluate.failure_breakdown(
+                    params,
+                    config,
+                    scenarios,
+                    res,
+                    agents=mode,
+                    replan_every=args.replan_every,
+                    batch_size=args.batch_size,
+                    post_process=pp,
+                )
+                extra["failures"] = fails
+                breakdowns.append(
+                    evaluate.failure_table(fails, len(scenarios), _label(name, mode))
+                )
+            records.append(results.run_record(name, mode, res, extra=extra))
+            if pp is None or carplan_result is None:
+                carplan_result = res
     payload = results.results_payload(
         records,
         command="carplan eval",
@@ -169,9 +184,10 @@ def run_eval(args: argparse.Namespace) -> int:
         },
     )
     appendix = "".join(breakdowns)
-    print(results.results_markdown(payload) + appendix)
+    cols = (nuplan.CLS_KEY,)
+    print(results.results_markdown(payload, extra_columns=cols) + appendix)
     json_path, md_path = results.write_results(
-        out_dir / "results.json", payload, appendix=appendix
+        out_dir / "results.json", payload, extra_columns=cols, appendix=appendix
     )
     gifs = []
     if args.gifs > 0:
@@ -224,6 +240,7 @@ def run_demo(args: argparse.Namespace) -> int:
         replan_every=1,
         baselines="log,log_plan,constant_velocity,stationary,idm_route",
         no_breakdown=False,
+        post_process=args.post_process,
         batch_size=args.batch_size,
         out=str(out / "eval"),
         gifs=1,
@@ -258,6 +275,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="skip the per-failure breakdown (it re-runs the failed episodes)",
     )
+    ev.add_argument(
+        "--post-process",
+        choices=["off", "on", "both"],
+        default="off",
+        help="hybrid rule-based selection among the top candidates (both: a row each)",
+    )
     ev.add_argument("--batch-size", type=int, default=16)
     ev.add_argument("--gifs", type=int, default=4, help="worst scenes rendered as GIFs")
     ev.add_argument("--out", default=None)
@@ -274,6 +297,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     demo.add_argument("--num", type=int, default=32, help="synthetic-val scenes")
     demo.add_argument("--batch-size", type=int, default=16)
+    demo.add_argument("--post-process", choices=["off", "on", "both"], default="both")
     demo.add_argument("--quiet", action="store_true")
     return parser
 

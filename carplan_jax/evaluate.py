@@ -28,9 +28,16 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from carplan_jax import baselines, checkpointing, features, policy, reference_lines
+from carplan_jax import (
+    baselines,
+    checkpointing,
+    features,
+    policy,
+    postprocess,
+    reference_lines,
+)
 from carplan_jax import config as _config
-from waymax_lite import controller, datatypes, rollout, runner
+from waymax_lite import controller, datatypes, metrics, rollout, runner, simulator
 
 BASELINES = (
     "log",
@@ -48,6 +55,8 @@ class ScenarioInputs:
 
     reference_lines: datatypes.Paths
     map_polylines: Any
+    # Road edges near the logged path, for the post-processing (None without).
+    road_edges: Any = None
 
 
 @functools.lru_cache(maxsize=8)
@@ -55,14 +64,27 @@ def _jitted_map_polylines(feature_config):
     return jax.jit(lambda s: features.prepare_map_polylines(s, feature_config))
 
 
+@functools.lru_cache(maxsize=2)
+def _jitted_road_edges():
+    return jax.jit(lambda s: metrics.prefilter_road_edges(simulator.reset(s)))
+
+
 def scenario_inputs(
-    state: datatypes.SimulatorState, config: _config.ExperimentConfig
+    state: datatypes.SimulatorState,
+    config: _config.ExperimentConfig,
+    road_edges: bool = False,
 ) -> ScenarioInputs:
-    """Reference lines and map polylines of one unbatched scenario."""
+    """Reference lines and map polylines (and, with `road_edges`, the road edges
+    near the logged path that post-processing checks) of one unbatched scenario."""
     lines = reference_lines.build_reference_lines(state, config.features)
     polylines = _jitted_map_polylines(config.features)(state)
+    edges = None
+    if road_edges:
+        edges = jax.tree.map(np.asarray, _jitted_road_edges()(state))
     return ScenarioInputs(
-        reference_lines=lines, map_polylines=jax.tree.map(np.asarray, polylines)
+        reference_lines=lines,
+        map_polylines=jax.tree.map(np.asarray, polylines),
+        road_edges=edges,
     )
 
 
@@ -75,12 +97,18 @@ def carplan_actor(
     config: _config.ExperimentConfig,
     replan_every: int = 1,
     controller_config: controller.ControllerConfig = controller.ControllerConfig(),
+    post_process: postprocess.PostProcessConfig | None = None,
 ):
     """CarPLAN as an SDC actor for `waymax_lite.rollout`.
 
     Its params are `(policy_params, ScenarioInputs)`. The actor state records the
     last plan (global frame), the chosen expert ids of each MoE layer for the
     selected query, and the selected candidate's score.
+
+    With `post_process`, the plan is chosen among the top candidates by the
+    hybrid rule + learned score (`postprocess.select_plan`); the
+    `ScenarioInputs` must then carry `road_edges` (`scenario_inputs(...,
+    road_edges=True)`).
     """
     horizon = config.model.num_future
 
@@ -94,10 +122,49 @@ def carplan_actor(
             map_polylines=inputs.map_polylines,
         )
         out = policy.plan(policy_params, feats, config)
-        traj = policy.select(out)  # (T, 5) AV frame
-        glob = policy.to_global(traj, state)
         r, k = out.logits.shape
-        best = jnp.argmax(out.logits.reshape(r * k))
+        pp_extra = {}
+        if post_process is None:
+            traj = policy.select(out)  # (T, 5) AV frame
+            glob = policy.to_global(traj, state)
+            best = jnp.argmax(out.logits.reshape(r * k))
+        else:
+            if inputs.road_edges is None:
+                raise ValueError(
+                    "post-processing needs ScenarioInputs.road_edges: build the "
+                    "inputs with scenario_inputs(state, config, road_edges=True)"
+                )
+            flat = out.trajectories.reshape((r * k,) + out.trajectories.shape[-2:])
+            cands = policy.to_global(flat, state)  # (R*K, T, 5) global
+            proposals = None
+            if post_process.snap_to_reference:
+                snap = jax.vmap(
+                    jax.vmap(
+                        lambda tr, pos, ok: postprocess.snap_to_reference(
+                            tr, pos, ok, post_process.snap_blend_s
+                        ),
+                        in_axes=(0, None, None),
+                    )
+                )(out.trajectories, feats.ref_pos, feats.ref_valid)
+                proposals = policy.to_global(snap.reshape(flat.shape), state)
+            chosen_plan, best, final, terms = postprocess.select_plan(
+                cands,
+                out.logits.reshape(r * k),
+                state,
+                inputs.road_edges,
+                inputs.reference_lines,
+                post_process,
+                controller_config,
+                proposals,
+            )
+            fallback = policy.to_global(out.ref_free, state)
+            glob = jnp.where(out.has_reference, chosen_plan, fallback)
+            chosen = jnp.argmax(final)
+            pp_extra = {
+                # Rule score of the chosen candidate; candidates the rules pass.
+                "pp_rule": terms["rule"][chosen],
+                "pp_num_safe": jnp.sum(terms["rule"] > 0).astype(jnp.int32),
+            }
         selected = out.router_selected.reshape(
             out.router_selected.shape[0], r * k, out.router_selected.shape[-1]
         )  # (L, R*K, E); L = 0 without SSE
@@ -106,6 +173,7 @@ def carplan_actor(
             "score": jax.nn.softmax(out.logits.reshape(r * k))[best],
             # The selected candidate's reference line is on the route.
             "on_route": feats.ref_on_route[best // k] & out.has_reference,
+            **pp_extra,
         }
         plan = controller.Plan(
             xy=glob[:horizon, :2], yaw=glob[:horizon, 2], valid=jnp.asarray(True)
@@ -119,6 +187,9 @@ def carplan_actor(
         "score": jnp.zeros((), jnp.float32),
         "on_route": jnp.zeros((), bool),
     }
+    if post_process is not None:
+        extra_init["pp_rule"] = jnp.zeros((), jnp.float32)
+        extra_init["pp_num_safe"] = jnp.zeros((), jnp.int32)
     return controller.planning_actor(
         plan_fn,
         horizon,
@@ -167,9 +238,11 @@ def evaluate_carplan(
     total: int | None = None,
     record: bool = False,
     description: str = "carplan",
+    post_process: postprocess.PostProcessConfig | None = None,
 ) -> runner.EvalResult:
-    """Closed-loop CarPLAN over scenarios (`jit(vmap(rollout))` per batch)."""
-    actor = carplan_actor(config, replan_every)
+    """Closed-loop CarPLAN over scenarios (`jit(vmap(rollout))` per batch);
+    `post_process` turns on the hybrid rule-based candidate selection."""
+    actor = carplan_actor(config, replan_every, post_process=post_process)
     cfg = rollout.RolloutConfig(agents=agents, record_actor_state=record)
     params = jax.tree.map(jnp.asarray, params)
     return runner.evaluate_policy(
@@ -181,7 +254,9 @@ def evaluate_carplan(
         progress=progress,
         total=total,
         description=description,
-        scenario_params_fn=lambda s: scenario_inputs(s, config),
+        scenario_params_fn=lambda s: scenario_inputs(
+            s, config, road_edges=post_process is not None
+        ),
     )
 
 
@@ -470,6 +545,7 @@ def failure_breakdown(
     agents: str = "idm",
     replan_every: int = 1,
     batch_size: int = 16,
+    post_process: postprocess.PostProcessConfig | None = None,
 ) -> list[dict[str, Any]]:
     """Per failed episode (offroad or collision) of `result`, what went wrong.
 
@@ -490,10 +566,11 @@ def failure_breakdown(
     failed = [i for i in range(len(scenarios)) if ep["OR"][i] > 0 or ep["CR"][i] > 0]
     if not failed:
         return []
-    actor = carplan_actor(config, replan_every)
+    actor = carplan_actor(config, replan_every, post_process=post_process)
     cfg = rollout.RolloutConfig(agents=agents, record_actor_state=True)
     fn = rollout.make_batched_rollout(actor, cfg, params_in_axes=(None, 0))
     params = jax.tree.map(jnp.asarray, params)
+    edges = post_process is not None
     plan_off = _plan_offroad_fn(PLAN_CHECK_STEPS)
     t0 = datatypes.CURRENT_INDEX
     out_rows = []
@@ -502,7 +579,10 @@ def failure_breakdown(
         ids = chunk + [chunk[-1]] * (batch_size - len(chunk))
         host = [jax.tree.map(np.asarray, scenarios[i]) for i in ids]
         states = jax.tree.map(lambda *xs: np.stack(xs), *host)
-        inputs = [jax.tree.map(np.asarray, scenario_inputs(h, config)) for h in host]
+        inputs = [
+            jax.tree.map(np.asarray, scenario_inputs(h, config, road_edges=edges))
+            for h in host
+        ]
         inputs = jax.tree.map(lambda *xs: np.stack(xs), *inputs)
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(
             jnp.asarray(ids)

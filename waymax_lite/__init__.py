@@ -3,7 +3,8 @@
 Modules (import them, not names): `datatypes` (the state pytrees), `geometry`,
 `config` (dataset capacities), `io` (WOMD readers without TensorFlow, shards),
 `dynamics`, `simulator` (reset/step), `agents` (sim agents and SDC actors),
-`metrics`, `evaluation` (LatentDriver episode aggregation), `rollout` (the scan),
+`metrics`, `evaluation` (LatentDriver episode aggregation), `nuplan` (nuPlan's
+closed-loop score), `rollout` (the scan),
 `runner` (batched evaluation), `results` (the results files of both eval
 commands), `controller` (plan tracking), `viz` (pictures),
 `synthetic` (the embedded procedural dataset, imported on demand).
@@ -56,6 +57,7 @@ __all__ = [
     "geometry",
     "io",
     "metrics",
+    "nuplan",
     "results",
     "rollout",
     "runner",

@@ -61,7 +61,7 @@ def _count(data: str, num: int | None) -> int | None:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from waymax_lite import results, rollout, runner
+    from waymax_lite import nuplan, results, rollout, runner
 
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     for p in policies:
@@ -98,9 +98,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         compat=args.compat,
         meta={"batch_size": args.batch_size},
     )
-    print(results.results_markdown(payload))
+    cols = (nuplan.CLS_KEY,)
+    print(results.results_markdown(payload, extra_columns=cols))
     if args.out:
-        json_path, md_path = results.write_results(args.out, payload)
+        json_path, md_path = results.write_results(
+            args.out, payload, extra_columns=cols
+        )
         print(f"wrote {json_path} and {md_path}")
     return 0
 

@@ -136,3 +136,34 @@ def test_training_keeps_the_best_closed_loop_checkpoint(tmp_path):
         steps = checkpointing.all_steps(m)
         assert 4 in steps  # kept: the best closed-loop AR, though not the latest
         assert checkpointing.best_step(m, evaluate.SELECT_KEY, "max") == 4
+
+
+def test_post_processing_runs_inside_the_closed_loop():
+    from carplan_jax import postprocess
+    from waymax_lite import rollout
+
+    dev = _dev()
+    scenes = _unstack(dev.states, 2)
+    pp = postprocess.PostProcessConfig(top_n=3, horizon=20)
+    res = evaluate.evaluate_carplan(
+        _params(), TINY, scenes, batch_size=2, progress=False, post_process=pp
+    )
+    assert 0.0 <= res.summary["AR[95:75]"] <= 100.0 and "CLS" in res.summary
+    # The actor records the rule score of what it chose, every step.
+    actor = evaluate.carplan_actor(TINY, post_process=pp)
+    cfg = rollout.RolloutConfig(agents="idm", record_actor_state=True, num_steps=5)
+    inputs = evaluate.scenario_inputs(scenes[0], TINY, road_edges=True)
+    params = jax.tree.map(jnp.asarray, _params())
+    out = jax.jit(lambda s, p: rollout.rollout(s, actor, cfg, p))(
+        scenes[0], (params, inputs)
+    )
+    extra = jax.device_get(out.actor_states.extra)
+    assert extra["pp_rule"].shape == (5,)
+    assert np.all((extra["pp_rule"] >= 0.0) & (extra["pp_rule"] <= 1.0))
+    assert np.all(extra["pp_num_safe"] <= 2 * pp.top_n)
+    # Without road edges in the inputs, the post-processing actor cannot run.
+    with pytest.raises(ValueError, match="road_edges=True"):
+        plain = evaluate.scenario_inputs(scenes[0], TINY)
+        jax.jit(lambda s, p: rollout.rollout(s, actor, cfg, p))(
+            scenes[0], (params, plain)
+        )

@@ -1,0 +1,381 @@
+"""Hybrid post-processing: rule-based scoring of CarPLAN's top candidates.
+
+CarPLAN follows PLUTO (and STR / PDM) here: the learned planner proposes, rules
+dispose. For the `top_n` candidates by learned score, each plan is
+forward-simulated for `horizon` steps with the closed-loop controller
+(`waymax_lite.controller.track`) and the bicycle model, against the other objects
+projected at constant velocity from their current state (the policy export does
+not carry the training-only prediction head). Each rollout is scored with the
+kernels of nuPlan's closed-loop score (`waymax_lite.nuplan`):
+
+  rule = NAC * DAC * (w_p progress + w_t TTC + w_c comfort) / (w_p + w_t + w_c)
+
+* NAC: 0 after an at-fault contact with a vehicle or vulnerable road user, 0.5
+  with a static object (a lateral contact counts as at fault: the planner cannot
+  know whether it will straddle lanes);
+* DAC: 0 if a corner goes more than `drivable_margin` beyond a road edge;
+* progress: distance gained along the route line (the on-route reference line;
+  the travelled distance when there is none), over the best candidate's;
+* TTC: 0 if a constant-velocity projection collides within `ttc_threshold_s`;
+* comfort: nuPlan's bounds on the simulated poses.
+
+The selected plan maximises `rule + learned_weight * softmax(logits)`, so rules
+decide between safe and unsafe candidates and the learned score between equally
+safe ones. Everything is jittable and vmappable; it runs inside the closed-loop
+`lax.scan` (`evaluate.carplan_actor(post_process=...)`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from waymax_lite import controller, datatypes, geometry, nuplan
+
+
+@dataclasses.dataclass(frozen=True)
+class PostProcessConfig:
+    """Settings of the hybrid post-processing.
+
+    Attributes:
+      top_n: candidates (by learned score) that are simulated and scored.
+      horizon: simulated steps (40 = 4 s).
+      check_every: steps between collision checks.
+      slow_check_every: steps between the costlier TTC and drivable checks.
+      num_agents: nearest objects taken into account.
+      num_edge_pairs: road-edge samples (with their predecessors) nearest to the
+        candidates that the drivable check searches, out of the prefiltered set.
+      drivable_margin: [m] a corner this far beyond a road edge fails DAC; the
+        default -0.3 asks for 0.3 m inside, because the offroad metric's side
+        test (nearest edge sample) flips by a few decimetres near the edge.
+      ttc_threshold_s: TTC below this fails the term (nuPlan: 0.95 s).
+      ttc_horizon_s: projection horizon of the TTC check (only < threshold
+        matters).
+      min_progress_m: below this best progress, every candidate's progress is 1.
+      weights: (progress, TTC, comfort) weights (nuPlan: 5, 5, 2).
+      learned_weight: weight of the learned softmax score.
+      snap_to_reference: also score each top candidate's speed profile laid on
+        its own reference line (`snap_to_reference`), PDM-style proposals that
+        keep the learned timing but the lane's geometry.
+      snap_blend_s: [s] the snapped proposal's lateral offset from the line
+        fades out over this time (it starts at the SDC's pose).
+    """
+
+    top_n: int = 6
+    horizon: int = 40
+    check_every: int = 2
+    slow_check_every: int = 4
+    num_agents: int = 32
+    num_edge_pairs: int = 256
+    drivable_margin: float = -0.3
+    ttc_threshold_s: float = 0.95
+    ttc_horizon_s: float = 1.0
+    min_progress_m: float = 5.0
+    weights: tuple[float, float, float] = (5.0, 5.0, 2.0)
+    learned_weight: float = 0.3
+    snap_to_reference: bool = True
+    snap_blend_s: float = 3.0
+
+    def __post_init__(self):
+        if min(self.top_n, self.check_every, self.slow_check_every) < 1 or (
+            self.horizon < 2
+        ):
+            raise ValueError("PostProcessConfig needs top_n >= 1, horizon >= 2")
+
+
+def snap_to_reference(
+    trajectory: jax.Array,
+    ref_pos: jax.Array,
+    ref_valid: jax.Array,
+    blend_s: float = 3.0,
+    dt: float = datatypes.DT,
+) -> jax.Array:
+    """A candidate's arc-length profile laid along a reference line (AV frame).
+
+    The SDC is at the origin; the line starts at its projection (`features`'
+    `ref_pos`). Point t of the result lies at the candidate's travelled distance
+    `s(t)` along the line, shifted sideways by the SDC's offset from the line
+    times a smoothstep that fades from 1 to 0 over `blend_s`, so the proposal
+    starts at the SDC and joins the line smoothly.
+
+    Args:
+      trajectory: `(T, 5)` (x, y, yaw, vx, vy) candidate, AV frame.
+      ref_pos: `(Q, 2)` line points; ref_valid: `(Q,)`.
+
+    Returns:
+      `(T, 5)` the snapped proposal (the candidate itself if the line has fewer
+      than 2 valid points).
+    """
+    xy = trajectory[:, :2]
+    steps = jnp.linalg.norm(jnp.diff(xy, axis=0, prepend=jnp.zeros((1, 2))), axis=-1)
+    s = jnp.cumsum(steps)  # (T,)
+    seg = jnp.diff(ref_pos, axis=0)
+    seg_ok = ref_valid[1:] & ref_valid[:-1]
+    seg_len = jnp.where(seg_ok, jnp.linalg.norm(seg, axis=-1), 0.0)
+    cum = jnp.concatenate([jnp.zeros((1,)), jnp.cumsum(seg_len)])  # (Q,)
+    # Strictly increasing knots for interp: invalid tails get tiny increments.
+    knots = cum + 1e-4 * jnp.arange(cum.shape[0])
+    heading = jnp.arctan2(seg[:, 1], seg[:, 0])
+    heading = jnp.concatenate([heading, heading[-1:]])
+    last = jnp.maximum(jnp.sum(ref_valid) - 1, 0)
+    heading = jnp.where(ref_valid, heading, heading[jnp.maximum(last - 1, 0)])
+    px = jnp.interp(s, knots, jnp.where(ref_valid, ref_pos[:, 0], ref_pos[last, 0]))
+    py = jnp.interp(s, knots, jnp.where(ref_valid, ref_pos[:, 1], ref_pos[last, 1]))
+    idx = jnp.clip(jnp.searchsorted(knots, s) - 1, 0, cum.shape[0] - 1)
+    yaw = heading[idx]
+    h0 = heading[0]
+    normal0 = jnp.stack([-jnp.sin(h0), jnp.cos(h0)])
+    offset = jnp.dot(-ref_pos[0], normal0)  # the SDC's signed offset from the line
+    tt = jnp.clip((jnp.arange(1, xy.shape[0] + 1) * dt) / blend_s, 0.0, 1.0)
+    fade = 1.0 - tt * tt * (3.0 - 2.0 * tt)
+    normal = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)], -1)
+    out_xy = jnp.stack([px, py], -1) + normal * (offset * fade)[:, None]
+    speed = jnp.diff(s, prepend=0.0) / dt
+    vel = speed[:, None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
+    snapped = jnp.concatenate([out_xy, yaw[:, None], vel], -1)
+    usable = jnp.sum(seg_ok) >= 1
+    return jnp.where(usable, snapped, trajectory)
+
+
+def simulate_plan(
+    pose: jax.Array,
+    speed: jax.Array,
+    plan: controller.Plan,
+    horizon: int,
+    ctrl: controller.ControllerConfig = controller.ControllerConfig(),
+) -> tuple[jax.Array, jax.Array]:
+    """Tracks a fixed plan for `horizon` steps with the controller and bicycle.
+
+    Args:
+      pose: `(3,)` current (x, y, yaw); speed: `()`; plan: global-frame plan.
+
+    Returns:
+      `(poses (horizon, 3), speeds (horizon,))` after each step.
+    """
+    dt = ctrl.dt
+
+    def step(carry, h):
+        p, v = carry
+        accel, kappa = controller.track(p, v, plan, h, ctrl)
+        c, s = jnp.cos(p[2]), jnp.sin(p[2])
+        x = p[0] + v * c * dt + 0.5 * accel * c * dt**2
+        y = p[1] + v * s * dt + 0.5 * accel * s * dt**2
+        yaw = geometry.wrap_angle(p[2] + kappa * (v * dt + 0.5 * accel * dt**2))
+        new = (jnp.stack([x, y, yaw]), v + accel * dt)
+        return new, new
+
+    _, (poses, speeds) = jax.lax.scan(step, (pose, speed), jnp.arange(horizon))
+    return poses, speeds
+
+
+def local_road_edges(
+    road_edges: datatypes.RoadgraphPoints, poses: jax.Array, num_pairs: int
+) -> datatypes.RoadgraphPoints:
+    """The `num_pairs` kept samples of a `metrics.prefilter_road_edges` set nearest
+    to the candidates' poses (every 10th), each with its predecessor slot.
+
+    The prefiltered layout (slot 2j+1 a kept sample, slot 2j its predecessor) is
+    preserved, so `metrics.signed_distance_to_road_edge`'s side rule still sees
+    the true previous sample.
+    """
+    num = road_edges.num_points // 2
+    if num_pairs >= num:
+        return road_edges
+    kept = jax.tree.map(lambda a: a[1::2], road_edges)  # (num,)
+    probe = poses[:, 9::10, :2].reshape(-1, 2)  # (N * H/10, 2)
+    d2 = jnp.sum((kept.xy[:, None, :] - probe[None]) ** 2, -1).min(-1)
+    d2 = jnp.where(kept.valid, d2, jnp.inf)
+    _, idx = jax.lax.top_k(-d2, num_pairs)
+    idx = jnp.sort(idx)
+    slots = jnp.stack([2 * idx, 2 * idx + 1], -1).reshape(-1)
+    return jax.tree.map(lambda a: a[slots], road_edges)
+
+
+def _nearest_objects(state: datatypes.SimulatorState, num: int):
+    """Boxes `(M, 5)`, velocities `(M, 2)`, valid `(M,)`, types `(M,)` of the
+    `num` valid objects nearest to the SDC at the current step."""
+    cur = jax.tree.map(lambda a: a[:, 0], state.current_sim_trajectory)
+    sdc = state.object_metadata.sdc_index
+    d2 = jnp.sum((cur.xy - cur.xy[sdc]) ** 2, -1)
+    ok = cur.valid & (jnp.arange(cur.x.shape[0]) != sdc)
+    num = min(num, cur.x.shape[0])
+    _, idx = jax.lax.top_k(-jnp.where(ok, d2, jnp.inf), num)
+    return (
+        cur.box5[idx],
+        cur.vel_xy[idx],
+        ok[idx],
+        state.object_metadata.object_types[idx],
+    )
+
+
+def score_rollouts(
+    poses: jax.Array,
+    speeds: jax.Array,
+    size: jax.Array,
+    z: jax.Array,
+    objects: tuple,
+    road_edges: datatypes.RoadgraphPoints,
+    route_xy: jax.Array,
+    route_valid: jax.Array,
+    config: PostProcessConfig,
+) -> dict[str, jax.Array]:
+    """Rule terms of N simulated candidates.
+
+    Args:
+      poses: `(N, H, 3)`; speeds: `(N, H)`; size: `(2,)` SDC length, width;
+      z: `()` SDC height; objects: `_nearest_objects` output; road_edges: `(R,)`
+      (e.g. `metrics.prefilter_road_edges`); route_xy `(Q, 2)`, route_valid `(Q,)`:
+      the route line (all invalid: none).
+
+    Returns:
+      `{nac, dac, progress, ttc, comfort, rule}`, each `(N,)`.
+    """
+    n, h = speeds.shape
+    dt = datatypes.DT
+    box, vel, valid, types = objects
+    steps = jnp.arange(config.check_every - 1, h, config.check_every)  # (C,)
+    slow = jnp.arange(config.slow_check_every - 1, h, config.slow_check_every)
+    road_edges = local_road_edges(road_edges, poses, config.num_edge_pairs)
+    taus = (steps + 1).astype(jnp.float32) * dt
+    shift = vel[None] * taus[:, None, None]  # (C, M, 2)
+    obj_t = box[None] + jnp.concatenate([shift, jnp.zeros(shift.shape[:2] + (3,))], -1)
+    obj_speed = jnp.linalg.norm(vel, axis=-1)  # (M,)
+
+    def ego_boxes(p):  # (H, 3) -> (H, 5)
+        return jnp.concatenate(
+            [p[:, :2], jnp.broadcast_to(size, (p.shape[0], 2)), p[:, 2:3]], -1
+        )
+
+    def one(p, v):
+        eb = ego_boxes(p)[steps]  # (C, 5)
+        ev = v[steps]
+        lateral = jnp.ones((len(steps),), bool)
+        _, _, fault = nuplan.collision_events(
+            eb,
+            ev,
+            jnp.ones((len(steps),), bool),
+            jnp.swapaxes(obj_t, 0, 1),
+            jnp.broadcast_to(obj_speed[:, None], (box.shape[0], len(steps))),
+            jnp.broadcast_to(valid[:, None], (box.shape[0], len(steps))),
+            lateral,
+        )
+        nac = nuplan.no_at_fault_collisions(fault, types)
+        sb, sv = ego_boxes(p)[slow], v[slow]  # (C', 5), (C',)
+        road = jax.vmap(lambda b: nuplan.corner_road_distance(b, z, road_edges))(sb)
+        dac = (jnp.max(road) <= config.drivable_margin).astype(jnp.float32)
+        ego_vel = sv[:, None] * jnp.stack([jnp.cos(sb[:, 4]), jnp.sin(sb[:, 4])], -1)
+        slow_taus = (slow + 1).astype(jnp.float32) * dt
+        obj_slow = box[None] + jnp.concatenate(
+            [
+                vel[None] * slow_taus[:, None, None],
+                jnp.zeros((len(slow), box.shape[0], 3)),
+            ],
+            -1,
+        )
+        ttc = jax.vmap(
+            lambda b, u, ob: nuplan.min_ttc(
+                b, u, ob, vel, valid, config.ttc_horizon_s, dt
+            )
+        )(sb, ego_vel, obj_slow)
+        moving = sv >= 0.05
+        ttc_ok = jnp.all((ttc >= config.ttc_threshold_s) | ~moving)
+        comfort = nuplan.comfort_ok(p[:, 0], p[:, 1], p[:, 2], jnp.ones((h,), bool))
+        return nac, dac, ttc_ok.astype(jnp.float32), comfort
+
+    nac, dac, ttc, comfort = jax.vmap(one)(poses, speeds)
+
+    has_route = jnp.sum(route_valid) >= 2
+    start = poses[:, 0, :2]
+    end = poses[:, -1, :2]
+    s = nuplan.path_position(
+        jnp.concatenate([start[:1], end], 0), route_xy, route_valid
+    )  # (1 + N,)
+    along = s[1:] - s[0]
+    travelled = jnp.sum(jnp.linalg.norm(jnp.diff(poses[..., :2], axis=1), axis=-1), -1)
+    gain = jnp.where(has_route, along, travelled)
+    best = jnp.max(gain)
+    progress = jnp.where(
+        best > config.min_progress_m,
+        jnp.clip(gain / jnp.maximum(best, 1e-6), 0.0, 1.0),
+        1.0,
+    )
+    w_p, w_t, w_c = config.weights
+    rule = nac * dac * (w_p * progress + w_t * ttc + w_c * comfort) / (w_p + w_t + w_c)
+    return {
+        "nac": nac,
+        "dac": dac,
+        "progress": progress,
+        "ttc": ttc,
+        "comfort": comfort,
+        "rule": rule,
+    }
+
+
+def select_plan(
+    trajectories: jax.Array,
+    logits: jax.Array,
+    state: datatypes.SimulatorState,
+    road_edges: datatypes.RoadgraphPoints,
+    route: datatypes.Paths,
+    config: PostProcessConfig = PostProcessConfig(),
+    ctrl: controller.ControllerConfig = controller.ControllerConfig(),
+    proposals: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
+    """Picks a plan by rules + learned score (one unbatched scenario).
+
+    Args:
+      trajectories: `(C, T, 5)` candidates in the GLOBAL frame (x, y, yaw, vx, vy).
+      logits: `(C,)` learned scores (-1e9 = invalid).
+      state: the current simulator state.
+      road_edges: `(R,)` road-edge points (prefiltered once per scenario).
+      route: reference lines `(P, Q)` (global); the first on-route line is the
+        progress reference.
+      proposals: optional `(C, T, 5)` global-frame alternatives of each
+        candidate (e.g. `snap_to_reference`); the top-N candidates' proposals
+        are scored too, with their candidate's learned score.
+
+    Returns:
+      `(plan (T, 5), index (), final scores (N or 2N,), terms)`: the chosen
+      plan, the index into C of the candidate it comes from, and the combined
+      scores and rule terms of the scored set (top-N, then their proposals).
+    """
+    num = min(config.top_n, logits.shape[0])
+    top_logits, top = jax.lax.top_k(logits, num)
+    probs = jax.nn.softmax(logits)[top]
+    cand = trajectories[top]  # (N, T, 5)
+    if proposals is not None:
+        cand = jnp.concatenate([cand, proposals[top]], 0)
+        probs = jnp.concatenate([probs, probs])
+        top_logits = jnp.concatenate([top_logits, top_logits])
+    horizon = min(config.horizon, trajectories.shape[1])
+    cur = jax.tree.map(lambda a: a[:, 0], state.current_sim_trajectory)
+    sdc = state.object_metadata.sdc_index
+    pose = jnp.stack([cur.x[sdc], cur.y[sdc], cur.yaw[sdc]])
+    speed = jnp.hypot(cur.vel_x[sdc], cur.vel_y[sdc])
+
+    def sim(tr):
+        plan = controller.Plan(xy=tr[:, :2], yaw=tr[:, 2], valid=jnp.asarray(True))
+        return simulate_plan(pose, speed, plan, horizon, ctrl)
+
+    poses, speeds = jax.vmap(sim)(cand)
+    on = route.on_route[:, 0] & jnp.any(route.valid, -1)
+    line = jnp.argmax(on)
+    route_xy = jnp.stack([route.x[line], route.y[line]], -1)
+    route_valid = route.valid[line] & on[line]
+    terms = score_rollouts(
+        poses,
+        speeds,
+        jnp.stack([cur.length[sdc], cur.width[sdc]]),
+        cur.z[sdc],
+        _nearest_objects(state, config.num_agents),
+        road_edges,
+        route_xy,
+        route_valid,
+        config,
+    )
+    final = terms["rule"] + config.learned_weight * probs
+    final = jnp.where(top_logits > -1e8, final, -jnp.inf)
+    chosen = jnp.argmax(final)
+    return cand[chosen], top[chosen % num], final, terms

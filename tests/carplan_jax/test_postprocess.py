@@ -1,0 +1,197 @@
+"""Hybrid post-processing on hand-built roads: the rules veto unsafe candidates."""
+
+from __future__ import annotations
+
+import pathlib
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(pathlib.Path(__file__).parents[1] / "waymax_lite"))
+
+from _scenes import straight_road_scene  # noqa: E402
+
+from carplan_jax import postprocess  # noqa: E402
+from waymax_lite import controller, datatypes, metrics, simulator  # noqa: E402
+
+H = 80
+STEP = (np.arange(H) + 1) * datatypes.DT
+
+
+def _state(**kw):
+    # Road band -2 < y < 6; SDC (object 0) at x = 10 m, 10 m/s along +x at t = 10.
+    return simulator.reset(straight_road_scene(**kw))
+
+
+def _route():
+    xs = np.arange(-50.0, 300.0, 1.0, dtype=np.float32)
+    n = len(xs)
+    return datatypes.Paths(
+        x=jnp.asarray(xs)[None],
+        y=jnp.zeros((1, n)),
+        z=jnp.zeros((1, n)),
+        ids=jnp.zeros((1, n), jnp.int32),
+        valid=jnp.ones((1, n), bool),
+        arc_length=jnp.asarray(xs - xs[0])[None],
+        on_route=jnp.ones((1, 1), bool),
+    )
+
+
+def _traj(x, y):
+    x, y = np.broadcast_to(x, (H,)), np.broadcast_to(y, (H,))
+    yaw = np.arctan2(np.gradient(y), np.gradient(x))
+    vx, vy = np.gradient(x, datatypes.DT), np.gradient(y, datatypes.DT)
+    return np.stack([x, y, yaw, vx, vy], -1).astype(np.float32)
+
+
+def _pick(state, cands, logits, **cfg):
+    config = postprocess.PostProcessConfig(**cfg)
+    edges = metrics.prefilter_road_edges(state)
+    _, idx, final, terms = jax.jit(
+        lambda c, lg: postprocess.select_plan(c, lg, state, edges, _route(), config)
+    )(jnp.asarray(np.stack(cands)), jnp.asarray(logits, jnp.float32))
+    return int(idx), np.asarray(final), jax.tree.map(np.asarray, terms)
+
+
+X0 = 10.0  # the SDC's x at t = 10 (10 m/s from x = 0)
+STRAIGHT = _traj(X0 + 10.0 * STEP, 0.0)
+VEER = _traj(X0 + 10.0 * STEP, -0.25 * STEP**2)  # leaves the road (y < -2)
+T_STOP = np.minimum(STEP, 2.0)
+STOP = _traj(X0 + 10.0 * T_STOP - 2.5 * T_STOP**2, 0.0)  # stops in 2 s, 10 m
+
+
+def test_simulate_plan_tracks_a_straight_plan():
+    plan = controller.Plan(
+        xy=jnp.asarray(STRAIGHT[:, :2]), yaw=jnp.asarray(STRAIGHT[:, 2]), valid=True
+    )
+    poses, speeds = postprocess.simulate_plan(
+        jnp.array([X0, 0.0, 0.0]), jnp.float32(10.0), plan, 40
+    )
+    np.testing.assert_allclose(poses[-1], [X0 + 40.0, 0.0, 0.0], atol=0.05)
+    np.testing.assert_allclose(speeds, 10.0, atol=0.05)
+
+
+def test_offroad_candidate_is_vetoed():
+    idx, final, terms = _pick(
+        _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,)),
+        [VEER, STRAIGHT],
+        [5.0, 0.0],
+    )
+    assert idx == 1
+    # top-N order is by logit: VEER first.
+    np.testing.assert_array_equal(terms["dac"], [0.0, 1.0])
+
+
+def test_collision_candidate_is_vetoed():
+    # A stopped car 25 m ahead in the SDC's lane: straight on hits it in 4 s,
+    # stopping in 10 m does not.
+    state = _state(speeds=(10.0, 0.0), starts=(0.0, 35.0), lanes=(0.0, 0.0))
+    idx, _, terms = _pick(state, [STRAIGHT, STOP], [5.0, 0.0])
+    assert idx == 1
+    np.testing.assert_array_equal(terms["nac"], [0.0, 1.0])
+
+
+def test_progress_breaks_ties_between_safe_candidates():
+    # Empty road: stopping is safe but makes less progress than driving on.
+    state = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    idx, _, terms = _pick(state, [STOP, STRAIGHT], [0.2, 0.0])
+    assert idx == 1
+    assert terms["progress"][1] == pytest.approx(1.0)
+    assert terms["progress"][0] < 0.5
+    # A strong enough learned preference wins between safe candidates.
+    idx, _, _ = _pick(state, [STOP, STRAIGHT], [10.0, 0.0], learned_weight=10.0)
+    assert idx == 0
+
+
+def test_learned_order_when_all_candidates_fail():
+    state = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    idx, _, terms = _pick(state, [VEER, VEER], [0.0, 3.0])
+    assert idx == 1 and terms["rule"].max() == 0.0
+
+
+def test_invalid_candidates_never_chosen():
+    state = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    idx, final, _ = _pick(state, [STRAIGHT, STRAIGHT, VEER], [-1e9, -1e9, 0.0], top_n=3)
+    assert idx == 2
+
+
+def test_vmap_matches_single():
+    states = [
+        _state(speeds=(10.0, 0.0), starts=(0.0, 35.0), lanes=(0.0, 0.0)),
+        _state(speeds=(10.0, 0.0), starts=(0.0, 35.0), lanes=(0.0, 3.5)),
+    ]
+    cands = jnp.asarray(np.stack([STRAIGHT, STOP]))
+    logits = jnp.asarray([5.0, 0.0])
+    config = postprocess.PostProcessConfig()
+    edges = [metrics.prefilter_road_edges(s) for s in states]
+    single = [
+        int(postprocess.select_plan(cands, logits, s, e, _route(), config)[1])
+        for s, e in zip(states, edges, strict=True)
+    ]
+
+    def pick(s, e):
+        return postprocess.select_plan(cands, logits, s, e, _route(), config)[1]
+
+    batched = jax.jit(jax.vmap(pick))(
+        datatypes.stack_states(states), jax.tree.map(lambda *x: jnp.stack(x), *edges)
+    )
+    assert single == [1, 0]  # the car in the other lane is no obstacle
+    np.testing.assert_array_equal(np.asarray(batched), single)
+
+
+def test_snap_to_reference_keeps_timing_and_joins_the_line():
+    # A line along y = 1 (the SDC 1 m to its right), and a candidate that drifts
+    # away from it to y = -3 at 10 m/s.
+    q = np.arange(60, dtype=np.float32) * 3.0
+    ref_pos = jnp.asarray(np.stack([q, np.ones_like(q)], -1))
+    cand = jnp.asarray(_traj(10.0 * STEP, -0.05 * STEP**2))
+    snap = np.asarray(
+        postprocess.snap_to_reference(cand, ref_pos, jnp.ones(60, bool), 3.0)
+    )
+    steps = np.linalg.norm(
+        np.diff(np.asarray(cand[:, :2]), axis=0, prepend=0.0), axis=-1
+    )
+    # Arc length along the line = the candidate's travelled distance.
+    np.testing.assert_allclose(snap[:, 0], np.cumsum(steps), atol=0.05)
+    # Starts at the SDC's offset (y ~ 0 after 0.1 s), on the line after 3 s.
+    assert abs(snap[0, 1]) < 0.01
+    np.testing.assert_allclose(snap[29:, 1], 1.0, atol=1e-5)
+    assert np.all(np.diff(snap[:30, 1]) >= -1e-6)  # monotone blend
+    np.testing.assert_allclose(snap[:, 2], 0.0, atol=1e-6)
+    # Too short a line: the candidate unchanged.
+    short = postprocess.snap_to_reference(cand, ref_pos, jnp.arange(60) < 1, 3.0)
+    np.testing.assert_array_equal(np.asarray(short), np.asarray(cand))
+
+
+def test_snapped_proposal_rescues_an_understeering_candidate():
+    # The only learned candidate leaves the road; its proposal on the route
+    # line (y = 0) keeps its speed and stays on the road.
+    state = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    config = postprocess.PostProcessConfig()
+    edges = metrics.prefilter_road_edges(state)
+    cands = jnp.asarray(VEER[None])
+    proposal = jnp.asarray(STRAIGHT[None])
+    plan, idx, final, terms = postprocess.select_plan(
+        cands, jnp.zeros(1), state, edges, _route(), config, proposals=proposal
+    )
+    assert int(idx) == 0
+    np.testing.assert_array_equal(np.asarray(terms["dac"]), [0.0, 1.0])
+    np.testing.assert_allclose(np.asarray(plan), STRAIGHT)
+
+
+def test_local_road_edges_keep_predecessor_layout():
+    state = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    edges = metrics.prefilter_road_edges(state, k=64)
+    poses = jnp.asarray(np.stack([STRAIGHT[:40, :3]]))
+    local = postprocess.local_road_edges(edges, poses, 16)
+    assert local.num_points == 32
+    assert not np.any(np.asarray(local.valid[0::2]))  # predecessor slots
+    # The same signed distances at the candidate's probe poses (every 1 s) as
+    # with the whole set.
+    q = jnp.asarray(STRAIGHT[9:40:10, :2])
+    full, _ = metrics.signed_distance_to_road_edge(q, jnp.zeros(len(q)), edges)
+    near, _ = metrics.signed_distance_to_road_edge(q, jnp.zeros(len(q)), local)
+    np.testing.assert_allclose(np.asarray(near), np.asarray(full), atol=1e-6)
