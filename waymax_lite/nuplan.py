@@ -15,8 +15,12 @@ nuPlan scores a finished episode with four multipliers and four weighted terms:
 * DAC, drivable-area compliance: 0 once any SDC corner is more than 0.3 m on the
   off-road side of the road edges (the offroad metric's signed distance).
 * DDC, driving-direction compliance: with the SDC's progress measured along the
-  direction of its nearest lane, the largest distance driven against it within any
-  1 s window: < 2 m -> 1, < 6 m -> 0.5, else 0.
+  direction of its lane, the largest distance driven against it within any 1 s
+  window: < 2 m -> 1, < 6 m -> 0.5, else 0. Its lane: among the lane samples
+  within 1 m of the nearest one, the one best aligned with the SDC (where lanes
+  overlap, e.g. in junctions, one going its way is enough); the expert's logged
+  path counts as a lane in its direction of travel (nuPlan follows the expert's
+  route, and WOMD maps often lack the junction connector the expert drives on).
 * MP, making progress: 0 if EP < 0.2.
 * EP, ego progress: the SDC's progress along the expert's (logged) path over the
   expert's own, clipped to [0, 1]; 1 when the expert moved less than 2 m.
@@ -100,6 +104,7 @@ class CLSConfig:
     freeway_limit: float = 33.5
     surface_limit: float = 20.1
     straddle_radius: float = 3.0
+    lane_tolerance: float = 1.0
     comfort_window: int = 15
     comfort_order: int = 2
     min_lon_accel: float = -4.05
@@ -275,12 +280,21 @@ def _lane_points(roadgraph: datatypes.RoadgraphPoints) -> jax.Array:
 
 
 def lane_match(
-    xy: jax.Array, roadgraph: datatypes.RoadgraphPoints
+    xy: jax.Array,
+    roadgraph: datatypes.RoadgraphPoints,
+    heading: jax.Array | None = None,
+    tolerance: float = 1.0,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Nearest vehicle-lane centre sample of each query point.
 
+    With `heading`, the lane samples within `tolerance` of the nearest one are
+    candidates and the one whose direction agrees best with the heading wins:
+    where lanes overlap (junctions, merges) a car is "in a lane going its way"
+    if one is there, while a car in the oncoming lane (its centre about a lane
+    width away) still matches the oncoming lane.
+
     Args:
-      xy: `(Q, 2)` points; roadgraph: `(R,)`.
+      xy: `(Q, 2)` points; roadgraph: `(R,)`; heading: optional `(Q,)` [rad].
 
     Returns:
       `(direction (Q, 2), lane_type (Q,), lane_id (Q,), distance (Q,))`; distance
@@ -289,7 +303,14 @@ def lane_match(
     cand = _lane_points(roadgraph)
     d2 = jnp.sum((xy[:, None, :] - roadgraph.xy[None]) ** 2, -1)
     d2 = jnp.where(cand[None], d2, jnp.inf)
-    i = jnp.argmin(d2, -1)
+    if heading is None:
+        i = jnp.argmin(d2, -1)
+    else:
+        d = jnp.sqrt(d2)
+        near = d <= jnp.min(d, -1, keepdims=True) + tolerance
+        unit = jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)  # (Q, 2)
+        align = jnp.einsum("qk,rk->qr", unit, roadgraph.dir_xy)
+        i = jnp.argmax(jnp.where(near, align, -jnp.inf), -1)
     dist = jnp.sqrt(jnp.take_along_axis(d2, i[:, None], -1)[:, 0])
     found = jnp.isfinite(dist)
     direction = jnp.where(found[:, None], roadgraph.dir_xy[i], 0.0)
@@ -492,6 +513,40 @@ def direction_violation(
     return jnp.maximum(0.0, -jnp.min(sums))
 
 
+def _with_expert_lane(
+    roadgraph: datatypes.RoadgraphPoints, log: datatypes.Trajectory, sdc: jax.Array
+) -> datatypes.RoadgraphPoints:
+    """The roadgraph plus the expert's logged path as one more lane (id -2).
+
+    nuPlan measures driving direction along the expert's route; WOMD maps (the
+    tf.Example's 20,000 samples especially) often lack the junction connector the
+    expert drives on, so without it a legal turn across oncoming lanes reads as
+    wrong-way driving.
+    """
+    xy = log.xy[sdc]  # (T, 2)
+    valid = log.valid[sdc]
+    step = jnp.diff(xy, axis=0, append=xy[-1:])
+    ok = valid & jnp.concatenate([valid[1:], jnp.zeros((1,), bool)])
+    norm = jnp.linalg.norm(step, axis=-1)
+    moving = ok & (norm > 1e-2)
+    unit = jnp.where(moving[:, None], step / jnp.maximum(norm, 1e-6)[:, None], 0.0)
+    n = xy.shape[0]
+    extra = datatypes.RoadgraphPoints(
+        x=xy[:, 0],
+        y=xy[:, 1],
+        z=log.z[sdc],
+        dir_x=unit[:, 0],
+        dir_y=unit[:, 1],
+        dir_z=jnp.zeros((n,)),
+        types=jnp.full((n,), int(datatypes.MapElementIds.LANE_SURFACE_STREET)),
+        ids=jnp.full((n,), -2, jnp.int32),
+        valid=moving,
+    )
+    return jax.tree.map(
+        lambda a, b: jnp.concatenate([a, b.astype(a.dtype)]), roadgraph, extra
+    )
+
+
 def _speed_limit(lane_type: jax.Array, config: CLSConfig) -> jax.Array:
     return jnp.where(
         lane_type == int(datatypes.MapElementIds.LANE_FREEWAY),
@@ -539,11 +594,15 @@ def episode_scores(
     ego_valid = ego.valid
     ego_speed = ego.speed
     rg = state.roadgraph_points
+    lanes_and_expert = _with_expert_lane(rg, state.log_trajectory, sdc)
 
     def per_step(args):
         box, z, xy, oth_box, oth_vel, oth_valid, speed = args
         road = corner_road_distance(box, z, rg)
-        direction, lane_type, _, _ = lane_match(xy[None], rg)
+        direction, _, _, _ = lane_match(
+            xy[None], lanes_and_expert, box[4][None], config.lane_tolerance
+        )
+        _, lane_type, _, _ = lane_match(xy[None], rg)
         straddle = straddles_lanes(box, rg, config.straddle_radius)
         vel = speed * jnp.stack([jnp.cos(box[4]), jnp.sin(box[4])])
         ttc = min_ttc(

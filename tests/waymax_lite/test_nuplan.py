@@ -211,13 +211,47 @@ def test_drivable_area_tolerance(sdc_y, expected):
     assert s["max_offroad_m"] == pytest.approx(-(sdc_y - 1.0) - 2.0, abs=0.05)
 
 
+def _against(scene_track, expert_track, lanes=((0.0, 1.0), (3.5, 1.0))):
+    """A scene whose expert (log) drives `expert_track` and whose simulated SDC
+    drives `scene_track` (the expert's path counts as a lane its way)."""
+    state = _scene([expert_track, FAR], lanes=lanes)
+    sim = _scene([scene_track, FAR], lanes=lanes).log_trajectory
+    return state.replace(sim_trajectory=sim)
+
+
+EXPERT = _track(x=50.0 + 10.0 * TIME, y=0.0)
+
+
 @pytest.mark.parametrize(("speed", "expected"), [(10.0, 0.0), (3.0, 0.5), (1.5, 1.0)])
 def test_wrong_way(speed, expected):
     # Against the +x lane: speed x 1 s is driven against it in every window.
     sdc = _track(x=200.0 - speed * TIME, y=0.0, yaw=np.pi)
-    s = _score(_scene([sdc, FAR]))
+    s = _score(_against(sdc, EXPERT))
     assert s["wrong_way_m"] == pytest.approx(speed * 1.0, rel=1e-3)
     assert s[nuplan.DDC] == expected
+
+
+def test_driving_direction_on_a_two_way_road():
+    two_way = ((0.0, 1.0), (3.5, -1.0))  # +x lane at y = 0, -x lane at y = 3.5
+    back = 200.0 - 10.0 * TIME
+    own = _score(_against(_track(x=back, y=3.5, yaw=np.pi), EXPERT, two_way))
+    assert own[nuplan.DDC] == 1.0 and own["wrong_way_m"] == pytest.approx(0.0)
+    wrong = _score(_against(_track(x=back, y=0.0, yaw=np.pi), EXPERT, two_way))
+    assert wrong[nuplan.DDC] == 0.0
+    # Overlapping lanes (a junction): one going the SDC's way is enough.
+    overlap = ((0.0, 1.0), (0.5, -1.0))
+    junction = _score(_against(_track(x=back, y=0.2, yaw=np.pi), EXPERT, overlap))
+    assert junction[nuplan.DDC] == 1.0
+
+
+def test_expert_path_counts_as_a_lane():
+    # The expert crosses where the map has only an oncoming lane (a junction
+    # connector missing from the map): following it is not wrong-way driving.
+    oncoming = ((0.0, -1.0),)
+    expert = _track(x=10.0 * TIME, y=0.0)
+    assert _score(_against(expert, expert, oncoming))[nuplan.DDC] == 1.0
+    far_expert = _track(x=10.0 * TIME, y=30.0)
+    assert _score(_against(expert, far_expert, oncoming))[nuplan.DDC] == 0.0
 
 
 def test_ego_progress_and_making_progress():
