@@ -7,6 +7,11 @@ plans/s (one plan per scenario-step) as the median of timed runs after a warm-up
 XLA's memory estimate and the process peak RSS, for each config and batch size.
 
   python bench/bench_closed_loop.py --configs cpu paper --batch 1 8 32
+  python bench/bench_closed_loop.py --configs cpu --batch 1 32 --post-process
+
+With `--post-process`, every (config, batch) is also run with the hybrid
+post-processing (`postprocess.PostProcessConfig()`), and the row reports
+`post_process_cost`: its rollout time over the plain policy's, same run.
 """
 
 from __future__ import annotations
@@ -28,14 +33,14 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from carplan_jax import config as _config  # noqa: E402
-from carplan_jax import evaluate, policy  # noqa: E402
+from carplan_jax import evaluate, policy, postprocess  # noqa: E402
 from waymax_lite import rollout, synthetic  # noqa: E402
 
 
-def bench(cfg_name, batch, scenes, inputs, repeats, agents):
+def bench(cfg_name, batch, scenes, inputs, repeats, agents, post_process=None):
     cfg = _config.load_config(cfg_name)
     params = policy.init(jax.random.key(0), cfg)
-    actor = evaluate.carplan_actor(cfg, replan_every=1)
+    actor = evaluate.carplan_actor(cfg, replan_every=1, post_process=post_process)
     rcfg = rollout.RolloutConfig(agents=agents)
     fn = rollout.make_batched_rollout(actor, rcfg, params_in_axes=(None, 0))
     pick = [i % len(scenes) for i in range(batch)]
@@ -58,6 +63,7 @@ def bench(cfg_name, batch, scenes, inputs, repeats, agents):
         "config": cfg_name,
         "batch": batch,
         "agents": agents,
+        "post_process": post_process is not None,
         "compile_s": round(compile_s, 2),
         "rollout_s_median": round(med, 3),
         "scenario_steps_per_s": round(steps / med, 1),
@@ -73,14 +79,23 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--agents", default="idm", choices=["idm", "log"])
     p.add_argument("--num-scenes", type=int, default=8)
+    p.add_argument(
+        "--post-process",
+        action="store_true",
+        help="also time the hybrid post-processing and report its cost ratio",
+    )
     args = p.parse_args(argv)
     syn = synthetic.SyntheticConfig()
     scenes = [
         synthetic.generate_scenario("synthetic-val", k, syn)[0]
         for k in range(args.num_scenes)
     ]
+    edges = args.post_process
     inputs = {
-        name: [evaluate.scenario_inputs(s, _config.load_config(name)) for s in scenes]
+        name: [
+            evaluate.scenario_inputs(s, _config.load_config(name), road_edges=edges)
+            for s in scenes
+        ]
         for name in args.configs
     }
     results = []
@@ -89,6 +104,21 @@ def main(argv=None):
             r = bench(name, b, scenes, inputs, args.repeats, args.agents)
             print(json.dumps(r), file=sys.stderr)
             results.append(r)
+            if args.post_process:
+                pp = bench(
+                    name,
+                    b,
+                    scenes,
+                    inputs,
+                    args.repeats,
+                    args.agents,
+                    postprocess.PostProcessConfig(),
+                )
+                pp["post_process_cost"] = round(
+                    pp["rollout_s_median"] / r["rollout_s_median"], 2
+                )
+                print(json.dumps(pp), file=sys.stderr)
+                results.append(pp)
     print(
         json.dumps(
             {
