@@ -238,9 +238,15 @@ def score_rollouts(
     steps = jnp.arange(config.check_every - 1, h, config.check_every)  # (C,)
     slow = jnp.arange(config.slow_check_every - 1, h, config.slow_check_every)
     road_edges = local_road_edges(road_edges, poses, config.num_edge_pairs)
-    taus = (steps + 1).astype(jnp.float32) * dt
-    shift = vel[None] * taus[:, None, None]  # (C, M, 2)
-    obj_t = box[None] + jnp.concatenate([shift, jnp.zeros(shift.shape[:2] + (3,))], -1)
+
+    def project(at):  # objects at constant velocity after steps `at` -> (len, M, 5)
+        shift = vel[None] * ((at + 1).astype(jnp.float32) * dt)[:, None, None]
+        return box[None] + jnp.concatenate(
+            [shift, jnp.zeros(shift.shape[:2] + (3,))], -1
+        )
+
+    obj_t = project(steps)
+    obj_slow = project(slow)
     obj_speed = jnp.linalg.norm(vel, axis=-1)  # (M,)
 
     def ego_boxes(p):  # (H, 3) -> (H, 5)
@@ -266,14 +272,6 @@ def score_rollouts(
         road = jax.vmap(lambda b: nuplan.corner_road_distance(b, z, road_edges))(sb)
         dac = (jnp.max(road) <= config.drivable_margin).astype(jnp.float32)
         ego_vel = sv[:, None] * jnp.stack([jnp.cos(sb[:, 4]), jnp.sin(sb[:, 4])], -1)
-        slow_taus = (slow + 1).astype(jnp.float32) * dt
-        obj_slow = box[None] + jnp.concatenate(
-            [
-                vel[None] * slow_taus[:, None, None],
-                jnp.zeros((len(slow), box.shape[0], 3)),
-            ],
-            -1,
-        )
         ttc = jax.vmap(
             lambda b, u, ob: nuplan.min_ttc(
                 b, u, ob, vel, valid, config.ttc_horizon_s, dt

@@ -151,6 +151,18 @@ def signed_distance_to_road_edge(
       `(signed_dist (Q,), has_edges ())`. Without any road-edge sample the
       distances are -inf (never offroad) and `has_edges` is False.
     """
+    dist, _, has_edges = nearest_road_edge(xy, z, roadgraph)
+    return dist, has_edges
+
+
+def nearest_road_edge(
+    xy: jax.Array, z: jax.Array, roadgraph: datatypes.RoadgraphPoints
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`signed_distance_to_road_edge` plus the index of the nearest sample.
+
+    Returns:
+      `(signed_dist (Q,), index (Q,) int, has_edges ())`.
+    """
     cand = _is_road_edge(roadgraph)  # (R,)
     dx = xy[:, 0:1] - roadgraph.x[None, :]
     dy = xy[:, 1:2] - roadgraph.y[None, :]
@@ -166,7 +178,7 @@ def signed_distance_to_road_edge(
     c = jnp.where(use_prior, c_prior, c)
     dist = jnp.linalg.norm(rel, axis=-1) * jnp.sign(c)
     has_edges = jnp.any(cand)
-    return jnp.where(has_edges, dist, -jnp.inf), has_edges
+    return jnp.where(has_edges, dist, -jnp.inf), i, has_edges
 
 
 def _corners_offroad(

@@ -234,13 +234,8 @@ def road_edge_distance(
     Returns:
       `(Q,)` float32 [m]; -inf without road edges.
     """
-    signed, _ = metrics.signed_distance_to_road_edge(xy, z, roadgraph)
+    signed, i, _ = metrics.nearest_road_edge(xy, z, roadgraph)
     cand = metrics._is_road_edge(roadgraph)
-    dx = xy[:, 0:1] - roadgraph.x[None, :]
-    dy = xy[:, 1:2] - roadgraph.y[None, :]
-    dz = metrics.Z_STRETCH * (z[:, None] - roadgraph.z[None, :])
-    d2 = jnp.where(cand[None, :], dx * dx + dy * dy + dz * dz, jnp.inf)
-    i = jnp.argmin(d2, axis=-1)
     r = roadgraph.num_points
     best = jnp.linalg.norm(xy - roadgraph.xy[i], axis=-1)
     for a, b in ((i - 1, i), (i, i + 1)):

@@ -69,23 +69,19 @@ def _scene(tracks, types=None, lanes=((0.0, 1.0), (3.5, 1.0)), edges=(-2.0, 6.0)
     )
     xs = np.arange(-100.0, 400.0, 1.0, dtype=np.float32)
     m = len(xs)
+    # (y, direction, type, id) of every polyline: lane centres, then the edges.
+    lines = [(ly, sign, 2, 10 + j) for j, (ly, sign) in enumerate(lanes)]
+    sides = zip(edges, (1, -1), strict=True)
+    lines += [(ey, sign, 15, 1 + j) for j, (ey, sign) in enumerate(sides)]
     px, py, dx, ty, ids = [], [], [], [], []
-    for j, (ly, sign) in enumerate(lanes):
+    for ly, sign, kind, pid in lines:
         px.append(xs if sign > 0 else xs[::-1])
         py.append(np.full(m, ly, np.float32))
         d = np.full(m, sign, np.float32)
         d[-1] = 0.0
         dx.append(d)
-        ty.append(np.full(m, 2))
-        ids.append(np.full(m, 10 + j))
-    for j, (ey, sign) in enumerate(zip(edges, (1.0, -1.0), strict=True)):
-        px.append(xs if sign > 0 else xs[::-1])
-        py.append(np.full(m, ey, np.float32))
-        d = np.full(m, sign, np.float32)
-        d[-1] = 0.0
-        dx.append(d)
-        ty.append(np.full(m, 15))
-        ids.append(np.full(m, 1 + j))
+        ty.append(np.full(m, kind))
+        ids.append(np.full(m, pid))
     cat = lambda v, dt=np.float32: jnp.asarray(np.concatenate(v).astype(dt))  # noqa: E731
     r = sum(len(p) for p in px)
     rg = datatypes.RoadgraphPoints(
