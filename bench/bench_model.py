@@ -17,15 +17,11 @@ import argparse
 import json
 import os
 import platform
-import time
 
 import jax
-import jax.numpy as jnp
-import numpy as np
 
 from carplan_jax import config as _config
-from carplan_jax import features as _features
-from carplan_jax import policy, types
+from carplan_jax import cost
 
 VARIANTS = {
     "baseline": ["model.use_dpe=false", "model.use_sse=false"],
@@ -33,62 +29,6 @@ VARIANTS = {
     "cmd_mlp_router": ["model.use_dpe=true", "model.use_sse=true", "model.router=mlp"],
     "carplan": ["model.use_dpe=true", "model.use_sse=true"],
 }
-
-
-def full_features(cfg: _config.ExperimentConfig, batch: int, seed: int = 0):
-    """Random, fully valid features of the configured caps, `(batch, ...)`."""
-    rng = np.random.default_rng(seed)
-    f = _features.dummy_features(cfg.features)
-
-    def fill(x):
-        if x.dtype == jnp.bool_:
-            return jnp.ones(x.shape, bool)
-        if jnp.issubdtype(x.dtype, jnp.integer):
-            return jnp.asarray(rng.integers(0, 3, x.shape), jnp.int32)
-        return jnp.asarray(rng.normal(0.0, 10.0, x.shape), jnp.float32)
-
-    f = jax.tree.map(fill, f)
-    f = f.replace(agent_index=jnp.arange(cfg.features.num_agents, dtype=jnp.int32))
-    return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), f)
-
-
-def count(tree) -> int:
-    return int(sum(x.size for x in jax.tree.leaves(tree)))
-
-
-def _throughput(fn, params, feats, seconds: float) -> float:
-    jax.block_until_ready(fn(params, feats))
-    n, t0 = 0, time.perf_counter()
-    while True:
-        jax.block_until_ready(fn(params, feats))
-        n += 1
-        dt = time.perf_counter() - t0
-        if dt >= seconds and n >= 3:
-            return n * feats.av_state.shape[0] / dt
-
-
-def bench_variant(cfg: _config.ExperimentConfig, seconds: float) -> dict:
-    params = policy.init_train(jax.random.key(0), cfg)
-    fn = jax.jit(lambda p, f: policy.plan(p, f, cfg))
-    res: dict = {
-        "policy_params": count(params["policy"]),
-        "train_params": count(params),
-        "disp_head_params": count(params["disp_head"]),
-    }
-    for batch in (1, 32):
-        feats = full_features(cfg, batch)
-        t0 = time.perf_counter()
-        compiled = fn.lower(params["policy"], feats).compile()
-        res[f"compile_s_b{batch}"] = round(time.perf_counter() - t0, 2)
-        if batch == 1:
-            cost = compiled.cost_analysis()
-            cost = cost[0] if isinstance(cost, list | tuple) else cost
-            res["gflops_per_plan"] = round(float(cost["flops"]) / 1e9, 4)
-            res["gmacs_per_plan"] = round(float(cost["flops"]) / 2e9, 4)
-        res[f"plans_per_s_b{batch}"] = round(
-            _throughput(compiled, params["policy"], feats, seconds), 2
-        )
-    return res
 
 
 def main(argv=None):
@@ -111,7 +51,7 @@ def main(argv=None):
     }
     for name in args.variants.split(","):
         cfg = _config.override(base, VARIANTS[name])
-        out["variants"][name] = bench_variant(cfg, args.seconds)
+        out["variants"][name] = cost.policy_cost(cfg, args.seconds)
         print(name, out["variants"][name], flush=True, file=__import__("sys").stderr)
     v = out["variants"]
     if "baseline" in v and "carplan" in v:
@@ -123,5 +63,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    del types
     main()

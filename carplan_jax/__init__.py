@@ -14,8 +14,10 @@ from carplan_jax.config import ExperimentConfig, load_config
 from carplan_jax.types import Features, PlannerOutput
 
 _LAZY = (
+    "ablate",
     "baselines",
     "checkpointing",
+    "cost",
     "data",
     "evaluate",
     "optim",

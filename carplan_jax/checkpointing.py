@@ -5,7 +5,8 @@ A training checkpoint is one orbax step directory holding three items:
 `config` (the experiment config as JSON) and `data` (the data iterator position
 as JSON). Retention keeps the last N checkpoints plus the best N by a validation
 metric. `export_policy` writes the policy-only params (no DispHead) plus the config
-for embedding; `load_policy` reads them back.
+for embedding; `load_policy` reads them back; `restore_params` reads a kept
+checkpoint's params without building the model.
 """
 
 from __future__ import annotations
@@ -224,6 +225,31 @@ def restore(
         ) from e
     _check_shapes(out["state"], abstract_state, step)
     return out["state"], dict(out["config"]), dict(out["data"])
+
+
+def restore_params(manager: ocp.CheckpointManager, step: int) -> tuple[Any, dict]:
+    """`(params, config)` of checkpoint `step` as saved, without a target structure.
+
+    For exporting a kept checkpoint (e.g. the best by validation) where the model
+    need not be built: the params come back as nested dicts of host arrays, the
+    structure `export_policy` writes and `load_policy` reads.
+
+    Raises:
+      CheckpointError: when the step cannot be read.
+    """
+    try:
+        out = manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(), config=ocp.args.JsonRestore()
+            ),
+        )
+    except Exception as e:
+        raise CheckpointError(
+            f"cannot read checkpoint {step} in {manager.directory}: "
+            f"{type(e).__name__}: {e}"
+        ) from e
+    return out["state"]["params"], dict(out["config"])
 
 
 def _path_str(path: tuple) -> str:

@@ -1,4 +1,4 @@
-"""The `carplan` command: train, eval, demo.
+"""The `carplan` command: train, eval, demo, ablate.
 
 carplan train --config cpu --workdir runs/cpu [--set k=v] [--steps N]
 carplan eval --checkpoint runs/cpu --data synthetic-val [--num N]
@@ -6,6 +6,7 @@ carplan eval --checkpoint runs/cpu --data synthetic-val [--num N]
              [--no-breakdown]   # results.md ends with a failure breakdown
              [--post-process off|on|both]  # hybrid rule-based candidate selection
 carplan demo [--out runs/demo]          # the README's main job, no download
+carplan ablate --table A --workdir runs/ablate_A [--seeds 0,1,2] [--steps N]
 """
 
 from __future__ import annotations
@@ -299,6 +300,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--batch-size", type=int, default=16)
     demo.add_argument("--post-process", choices=["off", "on", "both"], default="both")
     demo.add_argument("--quiet", action="store_true")
+    from carplan_jax import ablate  # noqa: PLC0415 (light: numpy and waymax_lite)
+
+    ablate.build_parser(
+        sub.add_parser("ablate", help="ablation study: variants x seeds, one table")
+    )
     return parser
 
 
@@ -313,6 +319,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "eval":
             return run_eval(args)
+        if args.command == "ablate":
+            from carplan_jax import ablate  # noqa: PLC0415
+
+            return ablate.main(args)
         return run_demo(args)
     except (ValueError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)

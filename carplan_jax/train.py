@@ -6,6 +6,8 @@
   workdir/log.jsonl       one JSON object per logged train step / validation
   workdir/checkpoints/    orbax checkpoints (last N + best by validation)
   workdir/policy/         policy-only export at the end (`checkpointing.load_policy`)
+  workdir/policy_best/    the same for the best checkpoint by validation (closed
+                          loop: dev AR[95:75]), see `export_selected_policy`
   workdir/nan_dump_*.npz  written when a loss goes NaN (then the run stops)
 
 The train step is one pure function `train_step(state, batch) -> (state, metrics)`
@@ -906,6 +908,8 @@ def _run(
             workdir / "policy",
             cfg_dict,
         )
+        if closed_loop:
+            export_selected_policy(workdir)
     input_share = wait_total / step_total if step_total > 0 else 0.0
     summary = {
         "step": step,
@@ -931,6 +935,56 @@ def _run(
         )
         log.close()
     return summary
+
+
+def selection_metric(cfg_dict: dict[str, Any]) -> tuple[str, str]:
+    """`(metric, mode)` ranking a run's checkpoints, from its saved config dict."""
+    tc = cfg_dict.get("train", {})
+    if int(tc.get("closed_loop_every", 0) or 0) > 0 and int(
+        tc.get("closed_loop_scenes", 0) or 0
+    ):
+        return CLOSED_LOOP_SELECT, "max"
+    return str(tc.get("best_metric", TrainConfig.best_metric)), "min"
+
+
+def export_selected_policy(
+    workdir: str | os.PathLike, out: str | os.PathLike | None = None
+) -> tuple[pathlib.Path, int]:
+    """Exports the policy of the run's best kept checkpoint by its validation metric.
+
+    With closed-loop validation that is the highest dev AR[95:75] (the model
+    selection of the recipe); otherwise the lowest `train.best_metric`. Falls back
+    to the latest checkpoint when none was validated.
+
+    Args:
+      workdir: a `train` workdir (with `config.json` and `checkpoints/`).
+      out: export directory (default `workdir/policy_best`).
+
+    Returns:
+      `(export directory, selected step)`.
+
+    Raises:
+      TrainingError: no checkpoint in `workdir`.
+    """
+    workdir = pathlib.Path(workdir).absolute()
+    cfg_dict = json.loads((workdir / "config.json").read_text())
+    metric, mode = selection_metric(cfg_dict)
+    manager = checkpointing.open_manager(
+        workdir / "checkpoints", best_metric=metric, best_mode=mode, read_only=True
+    )
+    try:
+        step = checkpointing.best_step(manager, metric, mode)
+        if step is None:
+            step = checkpointing.latest_step(manager)
+        if step is None:
+            raise TrainingError(f"no checkpoint in {workdir / 'checkpoints'}")
+        params, saved_cfg = checkpointing.restore_params(manager, step)
+    finally:
+        manager.close()
+    path = checkpointing.export_policy(
+        params, out or workdir / "policy_best", saved_cfg
+    )
+    return path, int(step)
 
 
 # ----------------------------------------------------------------------------

@@ -1,0 +1,558 @@
+"""Ablation studies: every variant x seed trained with one recipe, evaluated closed
+loop on the same scenes, and tabulated with seed spread and paired bootstrap CIs.
+
+    carplan ablate --table A --config cpu --seeds 0,1,2 --workdir runs/ablate_A
+                   [--steps N] [--set k=v ...] [--data synthetic-val] [--num N]
+                   [--agents both] [--variants Baseline,CarPLAN] [--report-only]
+
+Every variant of a table shares the preset, the `--set` overrides, the data,
+the schedule (`--steps`) and the seeds; only its own switches differ (`TABLES`).
+The budget per run is therefore equal by construction. Layout:
+
+    workdir/<variant>/seed<k>/           a `carplan train` workdir (resumes)
+    workdir/<variant>/seed<k>/eval_<agents>.json
+                                         closed-loop results (waymax_lite.results
+                                         schema, per-scenario values) of the policy
+                                         selected by the run's own validation
+    workdir/<variant>/cost.json          params, FLOPs, plans/s (`cost.policy_cost`)
+    workdir/table.md, table.json         the table
+
+A killed study resumes: a finished training (`train_summary.json`) or
+evaluation file is never recomputed, an unfinished training resumes from its
+last checkpoint. Differences to the table's reference variant come with a 95 %
+paired bootstrap interval over scenes (seeds resampled too, see
+`paired_bootstrap`), so the verdict reflects both scene and training noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from waymax_lite import evaluation, nuplan, results
+
+__all__ = [
+    "TABLES",
+    "Table",
+    "paired_bootstrap",
+    "run_ablation",
+    "summarize",
+    "table_markdown",
+]
+
+
+class Table:
+    """One ablation table: named variants (config overrides) and the reference."""
+
+    def __init__(
+        self, title: str, reference: str, variants: Mapping[str, Sequence[str]]
+    ):
+        if reference not in variants:
+            raise ValueError(f"reference {reference!r} is not a variant")
+        self.title = title
+        self.reference = reference
+        self.variants = {k: tuple(v) for k, v in variants.items()}
+
+
+_CMD = ("model.use_dpe=true", "model.use_sse=true")
+TABLES: dict[str, Table] = {
+    # The paper's Waymax ablation (its Table III): PLUTO-style baseline, DPE, CMD.
+    "A": Table(
+        "DPE and CMD (the paper's Waymax ablation)",
+        "Baseline",
+        {
+            "Baseline": ("model.use_dpe=false", "model.use_sse=false"),
+            "+DPE": ("model.use_dpe=true", "model.use_sse=false"),
+            "+CMD": ("model.use_dpe=false", "model.use_sse=true"),
+            "CarPLAN": _CMD,
+        },
+    ),
+    # CMD design (a subset of the paper's Tables IV-VI), all with DPE.
+    "B": Table(
+        "CMD design (router input, top-K, shared and routed experts)",
+        "CarPLAN",
+        {
+            "CarPLAN": _CMD,
+            "plain-query router": (*_CMD, "model.router=mlp"),
+            "top-1": (*_CMD, "model.top_k=1"),
+            "no shared experts": (*_CMD, "model.num_shared_experts=0"),
+            "4 experts": (*_CMD, "model.num_experts=4"),
+            "16 experts": (*_CMD, "model.num_experts=16"),
+        },
+    ),
+}
+
+# Per-episode values (one per scene) with a paired interval; x100 like the table.
+PAIRED_KEYS = (evaluation.AR_MEAN_KEY, "OR", "CR", "PR", nuplan.CLS_KEY)
+SUMMARY_KEYS = (evaluation.MAR_KEY, *PAIRED_KEYS)
+OPEN_LOOP_KEYS = ("val/ade", "val/fde")
+
+
+def _slug(name: str) -> str:
+    keep = [c if c.isalnum() else "_" for c in name.replace("+", "plus_")]
+    return "".join(keep).strip("_").lower() or "variant"
+
+
+def paired_bootstrap(
+    values: np.ndarray,
+    reference: np.ndarray,
+    *,
+    num_samples: int = 2000,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict[str, float]:
+    """Difference of means `values - reference` with a paired bootstrap interval.
+
+    Each bootstrap draw resamples the scenes (the same draw for both: paired) and,
+    independently per arm, the seeds; the statistic is the difference of the
+    seed-averaged scene means. With one seed per arm it is the plain paired
+    bootstrap over scenes.
+
+    Args:
+      values, reference: `(S, N)` per-seed, per-scene values over the same N
+        scenes in the same order (S may differ between the two).
+      num_samples: bootstrap draws.
+      seed: numpy seed of the draws (the interval is deterministic).
+      level: coverage of the percentile interval.
+
+    Returns:
+      `{'diff', 'lo', 'hi'}` in the units of the inputs.
+    """
+    v = np.atleast_2d(np.asarray(values, np.float64))
+    r = np.atleast_2d(np.asarray(reference, np.float64))
+    if v.shape[1] != r.shape[1]:
+        raise ValueError(f"scene counts differ: {v.shape[1]} vs {r.shape[1]}")
+    n = v.shape[1]
+    rng = np.random.default_rng(seed)
+
+    def seed_weights(s: int) -> np.ndarray:
+        if s == 1:
+            return np.ones((num_samples, 1))
+        return rng.multinomial(s, np.full(s, 1.0 / s), size=num_samples) / s
+
+    per_scene = seed_weights(v.shape[0]) @ v - seed_weights(r.shape[0]) @ r
+    idx = rng.integers(0, n, size=(num_samples, n))
+    draws = np.take_along_axis(per_scene, idx, axis=1).mean(axis=1)
+    alpha = (1.0 - level) / 2.0
+    lo, hi = np.quantile(draws, [alpha, 1.0 - alpha])
+    return {
+        "diff": float(v.mean(0).mean() - r.mean(0).mean()),
+        "lo": float(lo),
+        "hi": float(hi),
+    }
+
+
+def _per_scene(payload: Mapping[str, Any], key: str) -> tuple[list[str], np.ndarray]:
+    run = payload["runs"][0]
+    ps = run["per_scenario"]
+    return list(ps[results.SCENARIO_ID_KEY]), np.asarray(ps[key], np.float64)
+
+
+def _mean_std(xs: Sequence[float]) -> dict[str, float]:
+    a = np.asarray([x for x in xs if x is not None], np.float64)
+    if a.size == 0:
+        return {"mean": float("nan"), "std": float("nan"), "n": 0}
+    std = float(a.std(ddof=1)) if a.size > 1 else 0.0
+    return {"mean": float(a.mean()), "std": std, "n": int(a.size)}
+
+
+def summarize(
+    runs: Mapping[str, Mapping[int, Mapping[str, Any]]],
+    reference: str,
+    *,
+    costs: Mapping[str, Mapping[str, Any]] | None = None,
+    num_samples: int = 2000,
+) -> dict[str, Any]:
+    """Seed statistics and paired differences per variant and agents mode.
+
+    Args:
+      runs: `variant -> seed -> record`, a record holding `eval` (agents mode ->
+        results payload of that run) and `open_loop` (metric -> value).
+      reference: the variant differences are taken against.
+      costs: `variant -> cost.policy_cost` output (optional).
+      num_samples: bootstrap draws.
+
+    Returns:
+      `{'modes': {mode: {variant: {'seeds', key: mean/std, 'delta': {key: ...}}}},
+      'open_loop': {variant: {key: mean/std}}, 'cost': {variant: dict}}`.
+
+    Raises:
+      ValueError: when the reference is missing or runs disagree on the scenes.
+    """
+    if reference not in runs:
+        raise ValueError(f"reference variant {reference!r} has no runs")
+    modes = sorted(
+        {m for seeds in runs.values() for r in seeds.values() for m in r["eval"]}
+    )
+    out: dict[str, Any] = {"modes": {}, "open_loop": {}, "cost": {}}
+    for mode in modes:
+        table: dict[str, Any] = {}
+        ref_vals: dict[str, np.ndarray] = {}
+        ref_ids: list[str] | None = None
+        for variant in [reference, *[v for v in runs if v != reference]]:
+            seeds = sorted(s for s, r in runs[variant].items() if mode in r["eval"])
+            if not seeds:
+                continue
+            payloads = [runs[variant][s]["eval"][mode] for s in seeds]
+            row: dict[str, Any] = {"seeds": seeds}
+            for key in SUMMARY_KEYS:
+                row[key] = _mean_std(
+                    [p["runs"][0]["summary"].get(key) for p in payloads]
+                )
+            per_key: dict[str, np.ndarray] = {}
+            for key in PAIRED_KEYS:
+                rows, ids = [], None
+                for p in payloads:
+                    sid, vals = _per_scene(p, key)
+                    if ids is not None and sid != ids:
+                        raise ValueError(
+                            f"{variant}: seeds were evaluated on other scenes"
+                        )
+                    ids = sid
+                    rows.append(vals)
+                per_key[key] = 100.0 * np.stack(rows)
+                if variant == reference:
+                    ref_ids = ids
+                elif ids != ref_ids:
+                    raise ValueError(
+                        f"{variant} and {reference} were evaluated on other scenes"
+                    )
+            if variant == reference:
+                ref_vals = per_key
+            else:
+                row["delta"] = {
+                    key: paired_bootstrap(
+                        per_key[key], ref_vals[key], num_samples=num_samples
+                    )
+                    for key in PAIRED_KEYS
+                }
+            table[variant] = row
+        out["modes"][mode] = table
+    for variant, seeds in runs.items():
+        out["open_loop"][variant] = {
+            key: _mean_std([r.get("open_loop", {}).get(key) for r in seeds.values()])
+            for key in OPEN_LOOP_KEYS
+        }
+        if costs and variant in costs:
+            out["cost"][variant] = dict(costs[variant])
+    return out
+
+
+def _ms(stat: Mapping[str, float], digits: int = 2) -> str:
+    if not stat or stat.get("n", 0) == 0:
+        return "-"
+    if stat["n"] == 1:
+        return f"{stat['mean']:.{digits}f}"
+    return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+def _num(x: float | None, digits: int) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def _delta(d: Mapping[str, float] | None) -> str:
+    if not d:
+        return "ref."
+    return f"{d['diff']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}]"
+
+
+def _verdict(name: str, reference: str, delta: Mapping[str, Any], mode: str) -> str:
+    ar, off, col = delta[evaluation.AR_MEAN_KEY], delta["OR"], delta["CR"]
+
+    def word(d, higher_is_better=True):
+        if d["lo"] > 0:
+            return "better" if higher_is_better else "worse"
+        if d["hi"] < 0:
+            return "worse" if higher_is_better else "better"
+        return "no clear difference"
+
+    return (
+        f"- {name} vs {reference} ({mode}): AR[95:75] {_delta(ar)} -> {word(ar)}; "
+        f"OR {_delta(off)} -> {word(off, False)}; "
+        f"CR {_delta(col)} -> {word(col, False)}"
+    )
+
+
+def table_markdown(
+    summary: Mapping[str, Any], table: Table, meta: Mapping[str, Any]
+) -> str:
+    """The study as markdown: one table per agents mode, then the verdicts."""
+    lines = [f"# Ablation: {table.title}", ""]
+    for key, value in meta.items():
+        lines.append(f"- {key}: {value}")
+    lines.append("")
+    mode_names = {"idm": "reactive", "log": "non-reactive"}
+    verdicts: list[str] = []
+    for mode, rows in summary["modes"].items():
+        lines += [
+            f"## {mode_names.get(mode, mode)} (mean ± std over seeds; Δ vs "
+            f"{table.reference}: difference [95 % paired bootstrap CI])",
+            "",
+            "| Variant | seeds | AR[95:75] | ΔAR[95:75] | mAR[95:75] | OR | ΔOR "
+            "| CR | ΔCR | PR | CLS | ADE | FDE | params | GFLOPs | plans/s (B=1) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for variant, row in rows.items():
+            delta = row.get("delta")
+            ol = summary["open_loop"].get(variant, {})
+            c = summary["cost"].get(variant, {})
+            lines.append(
+                "| "
+                + " | ".join(
+                    [
+                        variant,
+                        str(len(row["seeds"])),
+                        _ms(row[evaluation.AR_MEAN_KEY]),
+                        _delta(delta and delta[evaluation.AR_MEAN_KEY]),
+                        _ms(row[evaluation.MAR_KEY]),
+                        _ms(row["OR"]),
+                        _delta(delta and delta["OR"]),
+                        _ms(row["CR"]),
+                        _delta(delta and delta["CR"]),
+                        _ms(row["PR"]),
+                        _ms(row[nuplan.CLS_KEY]),
+                        _ms(ol.get("val/ade", {})),
+                        _ms(ol.get("val/fde", {})),
+                        f"{c['policy_params'] / 1e6:.3f} M" if c else "-",
+                        _num(c.get("gflops_per_plan"), 4),
+                        _num(c.get("plans_per_s_b1"), 1),
+                    ]
+                )
+                + " |"
+            )
+            if delta:
+                verdicts.append(
+                    _verdict(
+                        variant, table.reference, delta, mode_names.get(mode, mode)
+                    )
+                )
+        lines.append("")
+    if verdicts:
+        lines += [
+            "## Verdicts (a difference counts only when its 95 % interval excludes 0)",
+            "",
+            *verdicts,
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def _write_json(path: pathlib.Path, obj: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=float))
+    tmp.replace(path)  # atomic: a killed study never leaves half a file
+
+
+def run_ablation(
+    table: Table | str,
+    workdir: str | pathlib.Path,
+    *,
+    config: str = "cpu",
+    overrides: Sequence[str] = (),
+    seeds: Sequence[int] = (0, 1, 2),
+    variants: Sequence[str] | None = None,
+    steps: int | None = None,
+    data: str = "synthetic-val",
+    num: int | None = None,
+    agents: Sequence[str] = ("idm", "log"),
+    batch_size: int = 16,
+    cost_seconds: float = 2.0,
+    report_only: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Trains, evaluates and tabulates one ablation table (resumable).
+
+    Args:
+      table: a `Table` or a key of `TABLES`.
+      workdir: study directory (see the module docstring for its layout).
+      config: preset or config file every variant starts from.
+      overrides: `key=value` overrides shared by every variant (the recipe).
+      seeds: training seeds (`train.seed`), the same for every variant.
+      variants: a subset of the table's variants (default: all); the reference
+        is always included.
+      steps: `train.num_steps` for every run (default: the preset's).
+      data, num: the closed-loop scenes (synthetic split or WOMD glob).
+      agents: sim-agent modes evaluated (`idm` reactive, `log` non-reactive).
+      batch_size: closed-loop evaluation batch.
+      cost_seconds: timing window of the plans/s figure (<= 0: parameter
+        counts only, no FLOPs or plans/s).
+      report_only: tabulate what exists, train and evaluate nothing.
+      progress: progress bars.
+
+    Returns:
+      The `summarize` output plus `meta` (settings and CPU time spent).
+    """
+    from carplan_jax import cost as _cost  # noqa: PLC0415 (heavy imports on use)
+    from carplan_jax import evaluate, train  # noqa: PLC0415
+
+    if isinstance(table, str):
+        if table not in TABLES:
+            raise ValueError(f"unknown table {table!r}; choose from {sorted(TABLES)}")
+        table = TABLES[table]
+    names = list(table.variants) if variants is None else list(variants)
+    unknown = [v for v in names if v not in table.variants]
+    if unknown:
+        raise ValueError(
+            f"unknown variants {unknown}; table has {list(table.variants)}"
+        )
+    if table.reference not in names:
+        names.insert(0, table.reference)
+    workdir = pathlib.Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    shared = list(overrides) + ([f"train.num_steps={steps}"] if steps else [])
+    scenarios: list | None = None
+    runs: dict[str, dict[int, dict[str, Any]]] = {}
+    costs: dict[str, dict[str, Any]] = {}
+    spent = {"train_s": 0.0, "eval_s": 0.0, "cost_s": 0.0}
+    for name in names:
+        vdir = workdir / _slug(name)
+        cost_file = vdir / "cost.json"
+        runs[name] = {}
+        for seed in seeds:
+            rdir = vdir / f"seed{seed}"
+            sets = [*shared, *table.variants[name], f"train.seed={seed}"]
+            cfg = train.load_config(config, sets)
+            summary_file = rdir / "train_summary.json"
+            if not summary_file.exists():
+                if report_only:
+                    continue
+                summary = train.train(cfg, rdir, progress=progress)
+                _, step = train.export_selected_policy(rdir)
+                summary["selected_step"] = step
+                summary["overrides"] = sets
+                _write_json(summary_file, summary)
+            summary = json.loads(summary_file.read_text())
+            spent["train_s"] += float(summary.get("wall_s") or 0.0)
+            record: dict[str, Any] = {
+                "eval": {},
+                "open_loop": _selected_open_loop(rdir, summary),
+            }
+            for mode in agents:
+                eval_file = rdir / f"eval_{mode}.json"
+                if not eval_file.exists():
+                    if report_only:
+                        continue
+                    if scenarios is None:
+                        from waymax_lite import cli as wl_cli  # noqa: PLC0415
+
+                        scenarios = list(wl_cli.iter_scenarios(data, num))
+                    params, ecfg = evaluate.load_checkpoint(rdir / "policy_best")
+                    res = evaluate.evaluate_carplan(
+                        params,
+                        ecfg,
+                        scenarios,
+                        agents=mode,
+                        batch_size=batch_size,
+                        progress=progress,
+                        total=len(scenarios),
+                        description=f"{name}/seed{seed}/{mode}",
+                    )
+                    payload = results.results_payload(
+                        [results.run_record(name, mode, res)],
+                        command="carplan ablate",
+                        data=data,
+                        num=num,
+                        meta={"variant": name, "seed": seed, "overrides": sets},
+                    )
+                    _write_json(eval_file, payload)
+                payload = json.loads(eval_file.read_text())
+                spent["eval_s"] += float(payload["runs"][0]["seconds"])
+                record["eval"][mode] = payload
+            runs[name][seed] = record
+        if not cost_file.exists() and not report_only:
+            t0 = time.perf_counter()
+            cfg = train.load_config(config, [*shared, *table.variants[name]])
+            c = _cost.policy_cost(cfg, seconds=cost_seconds, batches=(1,))
+            c["seconds"] = time.perf_counter() - t0
+            vdir.mkdir(parents=True, exist_ok=True)
+            _write_json(cost_file, c)
+        if cost_file.exists():
+            costs[name] = json.loads(cost_file.read_text())
+            spent["cost_s"] += float(costs[name].get("seconds", 0.0))
+    runs = {k: v for k, v in runs.items() if v}
+    out = summarize(runs, table.reference, costs=costs)
+    import jax  # noqa: PLC0415
+
+    out["meta"] = {
+        "config": config,
+        "overrides (every variant)": " ".join(shared) or "none",
+        "seeds": ",".join(str(s) for s in seeds),
+        "scenes": f"{data}" + (f" (first {num})" if num else ""),
+        "budget per run": f"train.num_steps={steps or 'preset'}, same data, "
+        "schedule and seeds for every variant",
+        "model selection": "each run's own best checkpoint by its validation "
+        "(closed-loop dev AR[95:75] when the preset validates closed loop)",
+        "CPU time": f"train {spent['train_s'] / 3600:.2f} h, closed-loop eval "
+        f"{spent['eval_s'] / 3600:.2f} h, cost {spent['cost_s'] / 60:.1f} min",
+        "machine": f"jax {jax.__version__}, {jax.devices()[0].platform}",
+    }
+    md = table_markdown(out, table, out["meta"])
+    (workdir / "table.md").write_text(md)
+    _write_json(workdir / "table.json", out)
+    return out
+
+
+def _selected_open_loop(
+    rdir: pathlib.Path, summary: Mapping[str, Any]
+) -> dict[str, float]:
+    """Open-loop validation metrics of the selected checkpoint (logged at its step)."""
+    step = summary.get("selected_step")
+    log = rdir / "log.jsonl"
+    found: dict[str, float] = {}
+    if log.exists():
+        for line in log.read_text().splitlines():
+            entry = json.loads(line)
+            if entry.get("event") == "val" and entry.get("step") == step:
+                found = {k: entry[k] for k in OPEN_LOOP_KEYS if k in entry}
+    if not found:  # no validation at the selected step: the run's last one
+        val = summary.get("val") or {}
+        found = {k: val[k] for k in OPEN_LOOP_KEYS if k in val}
+    return found
+
+
+def build_parser(
+    parser: argparse.ArgumentParser | None = None,
+) -> argparse.ArgumentParser:
+    """Arguments of `carplan ablate` (added to `parser` when given)."""
+    ap = parser or argparse.ArgumentParser(prog="carplan ablate", description=__doc__)
+    ap.add_argument("--table", choices=sorted(TABLES), required=True)
+    ap.add_argument("--workdir", required=True)
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--variants", default=None, help="comma-separated subset")
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--data", default="synthetic-val")
+    ap.add_argument("--num", type=int, default=None)
+    ap.add_argument("--agents", choices=["idm", "log", "both"], default="both")
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def main(args: argparse.Namespace) -> int:
+    """Runs `carplan ablate` with parsed arguments and prints the table."""
+    out = run_ablation(
+        args.table,
+        args.workdir,
+        config=args.config,
+        overrides=args.set,
+        seeds=[int(s) for s in args.seeds.split(",") if s],
+        variants=args.variants.split(",") if args.variants else None,
+        steps=args.steps,
+        data=args.data,
+        num=args.num,
+        agents=("idm", "log") if args.agents == "both" else (args.agents,),
+        batch_size=args.batch_size,
+        report_only=args.report_only,
+        progress=not args.quiet,
+    )
+    print(pathlib.Path(args.workdir, "table.md").read_text())
+    return 0 if out["modes"] else 1

@@ -1,0 +1,192 @@
+"""The ablation runner: paired bootstrap, seed statistics, the table, a tiny study."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from carplan_jax import ablate, train
+
+
+def test_paired_bootstrap_known_differences():
+    rng = np.random.default_rng(1)
+    ref = rng.normal(50.0, 10.0, size=(3, 400))
+    # Identical arms: zero difference; seeds that disagree still widen the
+    # interval (each arm's seeds are resampled on their own) around 0.
+    same = ablate.paired_bootstrap(ref, ref)
+    assert same["diff"] == 0.0 and same["lo"] < 0.0 < same["hi"]
+    flat = np.repeat(ref[:1], 3, axis=0)
+    zero = ablate.paired_bootstrap(flat, flat)
+    assert zero == pytest.approx({"diff": 0.0, "lo": 0.0, "hi": 0.0}, abs=1e-9)
+    # The same shift on every scene and seed: the interval collapses onto it.
+    shift = ablate.paired_bootstrap(flat + 2.0, flat)
+    assert shift["diff"] == pytest.approx(2.0)
+    assert shift["lo"] == pytest.approx(2.0) and shift["hi"] == pytest.approx(2.0)
+    # Noisy +0.5 per scene: the interval holds 0.5 and excludes 0.
+    noisy = ablate.paired_bootstrap(flat + rng.normal(0.5, 1.0, flat.shape), flat)
+    assert noisy["lo"] < 0.5 < noisy["hi"] and noisy["lo"] > 0.0
+    # Pairing matters: scene noise shared by both arms cancels.
+    unpaired = ablate.paired_bootstrap(flat[:, rng.permutation(400)] + 0.5, flat)
+    assert (noisy["hi"] - noisy["lo"]) < 0.5 * (unpaired["hi"] - unpaired["lo"])
+
+
+def test_paired_bootstrap_widens_with_seed_spread():
+    rng = np.random.default_rng(2)
+    ref = np.repeat(rng.normal(50.0, 5.0, size=(1, 500)), 3, axis=0)
+    # Same seed-mean (+1) either way; only one arm's seeds disagree strongly.
+    agree = ablate.paired_bootstrap(ref + 1.0, ref)
+    spread = ablate.paired_bootstrap(ref + np.array([[-5.0], [1.0], [7.0]]), ref)
+    assert agree["diff"] == pytest.approx(spread["diff"])
+    assert (spread["hi"] - spread["lo"]) > 5 * (agree["hi"] - agree["lo"] + 1e-9)
+    assert spread["lo"] < 0.0 < spread["hi"]
+    with pytest.raises(ValueError, match="scene counts"):
+        ablate.paired_bootstrap(ref, ref[:, :10])
+
+
+def _payload(ids, ar, off, col, name="x"):
+    n = len(ids)
+    per = {
+        "scenario_id": list(ids),
+        "AR[95:75]": list(ar),
+        "OR": list(off),
+        "CR": list(col),
+        "PR": [1.0] * n,
+        "CLS": list(ar),
+    }
+    summary = {
+        "AR[95:75]": 100 * float(np.mean(ar)),
+        "mAR[95:75]": 100 * float(np.mean(ar)),
+        "OR": 100 * float(np.mean(off)),
+        "CR": 100 * float(np.mean(col)),
+        "PR": 100.0,
+        "CLS": 100 * float(np.mean(ar)),
+    }
+    return {"runs": [{"name": name, "summary": summary, "per_scenario": per}]}
+
+
+def test_summarize_seed_stats_deltas_and_table():
+    ids = [f"s{i}" for i in range(4)]
+    runs = {
+        "Baseline": {
+            0: {
+                "eval": {"idm": _payload(ids, [1, 0, 0, 1], [0, 1, 1, 0], [0] * 4)},
+                "open_loop": {"val/ade": 2.0, "val/fde": 5.0},
+            },
+            1: {
+                "eval": {"idm": _payload(ids, [1, 1, 0, 0], [0, 0, 1, 1], [0] * 4)},
+                "open_loop": {"val/ade": 4.0, "val/fde": 7.0},
+            },
+        },
+        "CarPLAN": {
+            0: {
+                "eval": {"idm": _payload(ids, [1, 1, 1, 1], [0] * 4, [0] * 4)},
+                "open_loop": {"val/ade": 1.0},
+            },
+            1: {
+                "eval": {"idm": _payload(ids, [1, 1, 1, 0], [0, 0, 0, 1], [0] * 4)},
+                "open_loop": {"val/ade": 1.0},
+            },
+        },
+    }
+    costs = {
+        "CarPLAN": {
+            "policy_params": 2_000_000,
+            "gflops_per_plan": 0.5,
+            "plans_per_s_b1": 40.0,
+        }
+    }
+    out = ablate.summarize(runs, "Baseline", costs=costs)
+    base, ours = out["modes"]["idm"]["Baseline"], out["modes"]["idm"]["CarPLAN"]
+    assert base["AR[95:75]"]["mean"] == pytest.approx(50.0)
+    assert base["AR[95:75]"]["std"] == pytest.approx(0.0)
+    assert ours["AR[95:75]"]["mean"] == pytest.approx(87.5)
+    assert ours["AR[95:75]"]["std"] == pytest.approx(np.std([100, 75], ddof=1))
+    assert "delta" not in base
+    assert ours["delta"]["AR[95:75]"]["diff"] == pytest.approx(37.5)
+    assert ours["delta"]["OR"]["diff"] == pytest.approx(-37.5)
+    assert out["open_loop"]["Baseline"]["val/ade"]["mean"] == pytest.approx(3.0)
+    md = ablate.table_markdown(out, ablate.TABLES["A"], {"seeds": "0,1"})
+    assert "| CarPLAN | 2 | 87.50 ± 17.68 | +37.50 [" in md
+    assert "| Baseline | 2 | 50.00 ± 0.00 | ref. |" in md
+    assert "2.000 M" in md and "CarPLAN vs Baseline (reactive)" in md
+    # Runs on other scenes cannot be paired.
+    runs["CarPLAN"][1]["eval"]["idm"] = _payload(
+        ["a", "b", "c", "d"], [1] * 4, [0] * 4, [0] * 4
+    )
+    with pytest.raises(ValueError, match="other scenes"):
+        ablate.summarize(runs, "Baseline")
+    with pytest.raises(ValueError, match="no runs"):
+        ablate.summarize({"CarPLAN": runs["CarPLAN"]}, "Baseline")
+
+
+def test_tables_differ_only_in_their_switches():
+    cfg = lambda sets: train.config_to_dict(train.load_config("cpu", list(sets)))  # noqa: E731
+    for table in ablate.TABLES.values():
+        ref = cfg(table.variants[table.reference])
+        for name, sets in table.variants.items():
+            diff = train.config_differences(ref, cfg(sets))
+            assert all(k.startswith("model.") for k, _, _ in diff), (name, diff)
+            assert (name == table.reference) == (not diff), (name, diff)
+    with pytest.raises(ValueError, match="unknown table"):
+        ablate.run_ablation("Z", "unused")
+
+
+_TINY_STUDY = [
+    "train.train_samples=0",
+    "train.synthetic_pool=4",
+    "train.closed_loop_every=0",
+    "train.batch_size=4",
+    "train.eval_size=0",
+    "train.eval_every=0",
+    "train.log_every=1",
+]
+
+
+@pytest.mark.slow
+def test_tiny_study_trains_two_variants_writes_table_and_resumes(tmp_path, monkeypatch):
+    work = tmp_path / "study"
+    kwargs = dict(
+        config="tiny",
+        overrides=[*_TINY_STUDY, f"train.cache_dir={tmp_path / 'cache'}"],
+        seeds=(0,),
+        variants=["CarPLAN"],
+        steps=1,
+        num=2,
+        agents=("log",),
+        batch_size=2,
+        cost_seconds=0.0,
+        progress=False,
+    )
+    out = ablate.run_ablation("A", work, **kwargs)
+    rows = out["modes"]["log"]
+    assert list(rows) == ["Baseline", "CarPLAN"]
+    for name, slug in (("Baseline", "baseline"), ("CarPLAN", "carplan")):
+        run = work / slug / "seed0"
+        summary = json.loads((run / "train_summary.json").read_text())
+        assert summary["step"] == 1 and summary["selected_step"] == 1
+        assert (run / "policy_best").is_dir()
+        payload = json.loads((run / "eval_log.json").read_text())
+        assert payload["runs"][0]["num_scenarios"] == 2
+        assert 0.0 <= rows[name]["AR[95:75]"]["mean"] <= 100.0
+    assert "delta" in rows["CarPLAN"]
+    assert (
+        out["cost"]["CarPLAN"]["policy_params"]
+        > out["cost"]["Baseline"]["policy_params"]
+    )
+    md = (work / "table.md").read_text()
+    assert "| Baseline | 1 |" in md and "| CarPLAN | 1 |" in md
+
+    # A second call recomputes nothing: training and evaluation are never re-run.
+    def boom(*a, **k):
+        raise AssertionError("recomputed a finished run")
+
+    monkeypatch.setattr(train, "train", boom)
+    from carplan_jax import evaluate
+
+    monkeypatch.setattr(evaluate, "evaluate_carplan", boom)
+    again = ablate.run_ablation("A", work, **kwargs)
+    assert json.dumps(again["modes"], sort_keys=True) == json.dumps(
+        out["modes"], sort_keys=True
+    )
