@@ -31,7 +31,9 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
+from carplan_jax import config as _config  # noqa: E402
 from carplan_jax import data, train  # noqa: E402
+from carplan_jax import task as task_lib  # noqa: E402
 
 
 def _peak_device_mb() -> float | None:
@@ -45,10 +47,10 @@ def _peak_device_mb() -> float | None:
 
 def bench_config(name: str, steps: int, overrides: list[str], cache_dir: str) -> dict:
     """Benchmarks one config; returns its JSON record."""
-    cfg = train.load_config(name, overrides)
+    cfg = _config.load_config(name, overrides)
     tcfg = train.train_config(cfg)
     pool = max(tcfg.batch_size, 2 * jax.device_count())
-    cfg = train.load_config(
+    cfg = _config.load_config(
         name,
         [
             f"train.synthetic_pool={pool}",
@@ -66,7 +68,7 @@ def bench_config(name: str, steps: int, overrides: list[str], cache_dir: str) ->
     )
     tcfg = train.train_config(cfg)
     t0 = time.perf_counter()
-    task = train.make_task(cfg)
+    task = task_lib.make_task(cfg)
     pool_s = time.perf_counter() - t0
 
     # Fresh-scene cost: one new scene generated and turned into a sample.

@@ -126,7 +126,7 @@ MUTATIONS = [
     ),
     Mutation(
         "fde_last_step",
-        "carplan_jax/train.py",
+        "carplan_jax/task.py",
         "    fde = jnp.take_along_axis(err, last[:, None], -1)[:, 0]",
         "    fde = err[:, -1]",
         (CJ + "test_values.py",),

@@ -21,8 +21,12 @@ _LAZY = (
     "data",
     "evaluate",
     "optim",
+    "parallel",
     "postprocess",
+    "task",
     "train",
+    "train_cli",
+    "train_step",
 )
 
 __all__ = [

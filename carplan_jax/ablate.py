@@ -388,6 +388,7 @@ def run_ablation(
     Returns:
       The `summarize` output plus `meta` (settings and CPU time spent).
     """
+    from carplan_jax import config as _config  # noqa: PLC0415
     from carplan_jax import cost as _cost  # noqa: PLC0415 (heavy imports on use)
     from carplan_jax import evaluate, train  # noqa: PLC0415
 
@@ -417,7 +418,7 @@ def run_ablation(
         for seed in seeds:
             rdir = vdir / f"seed{seed}"
             sets = [*shared, *table.variants[name], f"train.seed={seed}"]
-            cfg = train.load_config(config, sets)
+            cfg = _config.load_config(config, sets)
             summary_file = rdir / "train_summary.json"
             if not summary_file.exists():
                 if report_only:
@@ -467,7 +468,7 @@ def run_ablation(
             runs[name][seed] = record
         if not cost_file.exists() and not report_only:
             t0 = time.perf_counter()
-            cfg = train.load_config(config, [*shared, *table.variants[name]])
+            cfg = _config.load_config(config, [*shared, *table.variants[name]])
             c = _cost.policy_cost(cfg, seconds=cost_seconds, batches=(1,))
             c["seconds"] = time.perf_counter() - t0
             vdir.mkdir(parents=True, exist_ok=True)

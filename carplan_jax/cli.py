@@ -213,7 +213,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     """Train briefly (or use the shipped checkpoint), evaluate, print, write a GIF."""
-    from carplan_jax import train
+    from carplan_jax import train_cli
 
     out = pathlib.Path(args.out)
     start = time.perf_counter()
@@ -226,7 +226,7 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"training the {args.config} config for {steps} steps in {workdir}")
         # A small scene pool keeps a fresh machine's demo to a few minutes.
         quick = ["train.synthetic_pool=128", "train.eval_size=16", "train.eval_every=0"]
-        rc = train.main(
+        rc = train_cli.main(
             ["--config", args.config, "--workdir", str(workdir), "--steps", str(steps)]
             + sum((["--set", s] for s in quick + list(args.set)), [])
         )
@@ -312,9 +312,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the `carplan` command."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "train":
-        from carplan_jax import train
+        from carplan_jax import train_cli
 
-        return train.main(argv[1:])
+        return train_cli.main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         if args.command == "eval":

@@ -19,6 +19,7 @@ from typing import Any, Union
 DPE_TARGETS = ("agents", "map", "both")
 ROUTERS = ("scene_aware", "mlp")
 HISTORY_ENCODERS = ("conv",)
+DATA_SOURCES = ("synthetic", "shards", "womd")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -291,48 +292,171 @@ class AugmentConfig:
 
 @dataclasses.dataclass(frozen=True)
 class OptimConfig:
-    """Optimiser (placeholder, extended by the training code).
+    """Optimizer settings (PLUTO's, with the schedule expressed per step).
 
     Attributes:
-      learning_rate: peak AdamW learning rate.
-      weight_decay: AdamW weight decay (kernels only).
-      warmup_steps: linear warm-up steps.
-      grad_clip: global-norm clip.
+      learning_rate: peak learning rate reached at the end of warmup.
+      end_learning_rate: learning rate at the end of the cosine decay.
+      warmup_fraction: share of the total steps spent in linear warmup from 0.
+      warmup_steps: explicit warmup length; overrides `warmup_fraction` when >= 0.
+      weight_decay: decoupled AdamW weight decay applied to masked-in kernels.
+      b1: Adam first-moment decay.
+      b2: Adam second-moment decay.
+      eps: Adam epsilon.
+      grad_clip: clip gradients to this global norm (0 disables clipping).
+      decay_param_names: parameter leaf names that receive weight decay (the
+        kernels of Dense/Conv/attention projections and stacked expert kernels).
+        Biases, LayerNorm scales, embeddings and raw learned tensors are excluded.
     """
 
     learning_rate: float = 1e-3
+    end_learning_rate: float = 1e-6
+    warmup_fraction: float = 0.12
+    warmup_steps: int = -1
     weight_decay: float = 1e-4
-    warmup_steps: int = 1000
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
     grad_clip: float = 5.0
+    decay_param_names: tuple[str, ...] = ("kernel",)
+
+    def __post_init__(self):
+        if not self.learning_rate > 0:
+            raise ValueError(
+                f"OptimConfig.learning_rate must be > 0, got {self.learning_rate!r}"
+            )
+        if self.end_learning_rate < 0:
+            raise ValueError(
+                "OptimConfig.end_learning_rate must be >= 0, got "
+                f"{self.end_learning_rate!r}"
+            )
+        if not 0.0 <= self.warmup_fraction < 1.0:
+            raise ValueError(
+                "OptimConfig.warmup_fraction must be in [0, 1), got "
+                f"{self.warmup_fraction!r}"
+            )
+        if self.weight_decay < 0:
+            raise ValueError(
+                f"OptimConfig.weight_decay must be >= 0, got {self.weight_decay!r}"
+            )
+        if self.grad_clip < 0:
+            raise ValueError(
+                f"OptimConfig.grad_clip must be >= 0, got {self.grad_clip!r}"
+            )
+        # JSON round trips turn tuples into lists; keep the field hashable.
+        object.__setattr__(self, "decay_param_names", tuple(self.decay_param_names))
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Training loop (placeholder, extended by the training code).
+    """The training loop and its data.
 
     Attributes:
-      batch_size: samples per step.
-      num_steps: optimisation steps.
-      seed: base PRNG seed.
-      log_every: steps between metric logs.
-      eval_every, eval_size, synthetic_pool, num_workers, train_samples,
-        windows_per_scene, window_stride, closed_loop_every, closed_loop_scenes:
-        as in `train.TrainConfig` (same defaults), so presets can set them.
+      batch_size: global batch size (all devices and hosts together).
+      num_steps: total optimizer steps of the run (the schedule's length).
+      seed: run seed (params init, per-step RNG, data order).
+      log_every: steps between progress-bar/log updates of averaged metrics.
+      eval_every: steps between validations (0: only at the end).
+      ckpt_every: steps between periodic checkpoints (a final one is always saved).
+      keep_last: most recent checkpoints kept.
+      keep_best: best-by-validation checkpoints kept.
+      best_metric: validation metric ranking checkpoints (lower is better).
+      eval_size: scenes in the fixed held-out validation set.
+      eval_batch_size: batch size of validation.
+      data_source: 'synthetic' (fresh generated scenes), 'shards' (saved
+        `waymax_lite.io` shards) or 'womd' (WOMD TFRecords).
+      data_path: glob(s), comma-separated, of shard/WOMD files (train).
+      eval_data_path: glob of validation files for 'shards'/'womd' (default:
+        the first `eval_size` scenes of `data_path`, which training then skips).
+      synthetic_pool: 'synthetic' source: size of the fixed pool of generated
+        train-split scenes trained on for many epochs (generated once and
+        cached as ready samples); 0 generates fresh scenes every step (exact
+        but generation-bound: ~0.3 s per scene on one core).
+      cache_dir: where ready sample tables are cached ('' = ~/.cache/carplan_jax).
+      shuffle: shuffle finite sources every epoch.
+      prefetch: batches prepared ahead on the background thread.
+      num_workers: processes generating synthetic scenes (1 = in-process).
+      export_policy: write the policy-only params to `workdir/policy` at the end.
+      train_samples: 'synthetic' source: distinct training samples written once
+        to an on-disk sample store (`data.write_sample_store`) and reused by
+        later runs; 0 uses `synthetic_pool` instead.
+      windows_per_scene: samples per generated episode (91-step windows).
+      window_stride: steps between the windows of one episode.
+      scenes_per_shard: generated episodes per store shard.
+      closed_loop_every: steps between closed-loop validations on
+        `synthetic-dev` (0: none); with it the best checkpoint is the one with
+        the highest closed-loop AR[95:75] (ties: lower OR).
+      closed_loop_scenes: `synthetic-dev` scenes of each closed-loop validation.
+      closed_loop_batch_size: scenes per jitted rollout call.
+      closed_loop_agents: 'idm' (reactive) or 'log' (non-reactive) others.
     """
 
     batch_size: int = 32
-    num_steps: int = 100_000
+    num_steps: int = 5000
     seed: int = 0
-    log_every: int = 100
+    log_every: int = 50
     eval_every: int = 500
+    ckpt_every: int = 500
+    keep_last: int = 3
+    keep_best: int = 1
+    best_metric: str = "val/ade"
     eval_size: int = 128
+    eval_batch_size: int = 32
+    data_source: str = "synthetic"
+    data_path: str = ""
+    eval_data_path: str = ""
     synthetic_pool: int = 2048
+    cache_dir: str = ""
+    shuffle: bool = True
+    prefetch: int = 4
     num_workers: int = 1
+    export_policy: bool = True
     train_samples: int = 0
     windows_per_scene: int = 8
     window_stride: int = 10
+    scenes_per_shard: int = 64
     closed_loop_every: int = 0
     closed_loop_scenes: int = 0
+    closed_loop_batch_size: int = 16
+    closed_loop_agents: str = "idm"
+
+    def __post_init__(self):
+        for name in ("batch_size", "num_steps", "log_every", "keep_last"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(
+                    f"TrainConfig.{name} must be a positive int, got {value!r}"
+                )
+        for name in (
+            "eval_every",
+            "ckpt_every",
+            "keep_best",
+            "eval_size",
+            "synthetic_pool",
+            "train_samples",
+            "closed_loop_every",
+            "closed_loop_scenes",
+        ):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name} must be >= 0")
+        for name in (
+            "windows_per_scene",
+            "window_stride",
+            "scenes_per_shard",
+            "closed_loop_batch_size",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1")
+        if self.closed_loop_agents not in ("idm", "log"):
+            raise ValueError("TrainConfig.closed_loop_agents must be 'idm' or 'log'")
+        if self.eval_batch_size < 1 or self.prefetch < 1 or self.num_workers < 1:
+            raise ValueError(
+                "TrainConfig.eval_batch_size, prefetch and num_workers must be >= 1"
+            )
+        if self.data_source not in DATA_SOURCES:
+            raise ValueError(
+                f"TrainConfig.data_source={self.data_source!r} not in {DATA_SOURCES}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -463,7 +587,17 @@ def load_config(
     """Loads a preset name ('paper', 'cpu', 'tiny'), a `.py` file defining
     `get_config()`, or a `.json` file written by `to_json`; then applies
     `overrides`.
+
+    A bare name that is not a preset resolves to `configs/<name>.py` when that
+    exists; `configs/<preset>.py` outside a checkout resolves to the preset.
     """
+    path = pathlib.Path(name_or_path)
+    if name_or_path not in PRESETS and path.suffix == "" and not path.exists():
+        candidate = pathlib.Path("configs") / f"{name_or_path}.py"
+        if candidate.exists():
+            name_or_path = str(candidate)
+    elif path.suffix == ".py" and path.stem in PRESETS and not path.exists():
+        name_or_path = path.stem
     if name_or_path in PRESETS:
         if name_or_path == "paper":
             from configs import paper as module

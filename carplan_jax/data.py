@@ -24,7 +24,8 @@ Each scenario becomes one sample at the current step (index 10): reference lines
 are built on the host once per scenario, then `features.build_features` and
 `features.build_targets` run on it. Samples are stacked into batches along a new
 leading axis. With several hosts, each process builds only its slice of the
-global batch (`jax.process_index()`), and `train.py` assembles the global array.
+global batch (`jax.process_index()`), and `parallel.shard_batch` assembles the
+global array.
 A background thread prefetches a bounded number of batches and records how long
 the producer and the consumer spent, so the input share of step time is measured.
 """

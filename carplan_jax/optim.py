@@ -9,69 +9,21 @@ Here the schedule is the smooth per-step version: linear warmup over
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from typing import Any
 
 import jax
 import optax
 
+from carplan_jax.config import OptimConfig
 
-@dataclasses.dataclass(frozen=True)
-class OptimConfig:
-    """Optimizer settings (PLUTO's, with the schedule expressed per step).
-
-    Attributes:
-      learning_rate: peak learning rate reached at the end of warmup.
-      end_learning_rate: learning rate at the end of the cosine decay.
-      warmup_fraction: share of the total steps spent in linear warmup from 0.
-      warmup_steps: explicit warmup length; overrides `warmup_fraction` when >= 0.
-      weight_decay: decoupled AdamW weight decay applied to masked-in kernels.
-      b1: Adam first-moment decay.
-      b2: Adam second-moment decay.
-      eps: Adam epsilon.
-      grad_clip: clip gradients to this global norm (0 disables clipping).
-      decay_param_names: parameter leaf names that receive weight decay (the
-        kernels of Dense/Conv/attention projections and stacked expert kernels).
-        Biases, LayerNorm scales, embeddings and raw learned tensors are excluded.
-    """
-
-    learning_rate: float = 1e-3
-    end_learning_rate: float = 1e-6
-    warmup_fraction: float = 0.12
-    warmup_steps: int = -1
-    weight_decay: float = 1e-4
-    b1: float = 0.9
-    b2: float = 0.999
-    eps: float = 1e-8
-    grad_clip: float = 5.0
-    decay_param_names: tuple[str, ...] = ("kernel",)
-
-    def __post_init__(self):
-        if not self.learning_rate > 0:
-            raise ValueError(
-                f"OptimConfig.learning_rate must be > 0, got {self.learning_rate!r}"
-            )
-        if self.end_learning_rate < 0:
-            raise ValueError(
-                "OptimConfig.end_learning_rate must be >= 0, got "
-                f"{self.end_learning_rate!r}"
-            )
-        if not 0.0 <= self.warmup_fraction < 1.0:
-            raise ValueError(
-                "OptimConfig.warmup_fraction must be in [0, 1), got "
-                f"{self.warmup_fraction!r}"
-            )
-        if self.weight_decay < 0:
-            raise ValueError(
-                f"OptimConfig.weight_decay must be >= 0, got {self.weight_decay!r}"
-            )
-        if self.grad_clip < 0:
-            raise ValueError(
-                f"OptimConfig.grad_clip must be >= 0, got {self.grad_clip!r}"
-            )
-        # JSON round trips turn tuples into lists; keep the field hashable.
-        object.__setattr__(self, "decay_param_names", tuple(self.decay_param_names))
+__all__ = [
+    "OptimConfig",
+    "decay_mask",
+    "make_optimizer",
+    "make_schedule",
+    "num_warmup_steps",
+]
 
 
 def num_warmup_steps(config: OptimConfig, total_steps: int) -> int:

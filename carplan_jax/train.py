@@ -1,4 +1,4 @@
-"""Training: the jitted train step, data parallelism, validation, the `train` command.
+"""Training: the loop of `train(config, workdir)`, validation, checkpoints, exports.
 
 `train(config, workdir)` runs (or resumes) a run in `workdir`:
 
@@ -10,34 +10,46 @@
                           loop: dev AR[95:75]), see `export_selected_policy`
   workdir/nan_dump_*.npz  written when a loss goes NaN (then the run stops)
 
-The train step is one pure function `train_step(state, batch) -> (state, metrics)`
-jitted with `donate_argnums=0`; on several devices the batch is sharded on its
-leading axis over a 1-D `('data',)` mesh and the state is replicated (no pmap).
+The parts live in their own modules: the pure, jitted step in `train_step`,
+devices and sharding in `parallel`, what is trained (model, loss, data,
+validation) in `task`, the `carplan train` command in `train_cli`, the config
+schema (`TrainConfig`, `OptimConfig`) in `config`.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
 import os
 import pathlib
-import sys
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-import optax
-from jax.sharding import NamedSharding
-from jax.sharding import PartitionSpec as P
 
-from carplan_jax import checkpointing, data, optim, train_state
+from carplan_jax import checkpointing, data, optim, parallel, train_state
+from carplan_jax.config import TrainConfig
+from carplan_jax.task import Task, make_task
+from carplan_jax.train_step import jit_train_step, make_train_step
 
-DATA_SOURCES = ("synthetic", "shards", "womd")
+__all__ = [
+    "CLOSED_LOOP_SELECT",
+    "NonFiniteLossError",
+    "Task",
+    "TrainConfig",
+    "TrainingError",
+    "check_resume_config",
+    "config_differences",
+    "config_to_dict",
+    "export_selected_policy",
+    "make_task",
+    "selection_metric",
+    "train",
+]
+
 # With closed-loop validation the best checkpoint has the highest dev AR[95:75]
 # (ties: lower OR); see `evaluate.SELECT_KEY`.
 CLOSED_LOOP_SELECT = "dev/select"
@@ -45,118 +57,6 @@ CLOSED_LOOP_SELECT = "dev/select"
 # restored parameters or their meaning; other sections (train, optim, name) may
 # change on resume (e.g. more steps).
 _STRICT_SECTIONS = ("model", "features", "loss")
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """The training loop and its data.
-
-    Attributes:
-      batch_size: global batch size (all devices and hosts together).
-      num_steps: total optimizer steps of the run (the schedule's length).
-      seed: run seed (params init, per-step RNG, data order).
-      log_every: steps between progress-bar/log updates of averaged metrics.
-      eval_every: steps between validations (0: only at the end).
-      ckpt_every: steps between periodic checkpoints (a final one is always saved).
-      keep_last: most recent checkpoints kept.
-      keep_best: best-by-validation checkpoints kept.
-      best_metric: validation metric ranking checkpoints (lower is better).
-      eval_size: scenes in the fixed held-out validation set.
-      eval_batch_size: batch size of validation.
-      data_source: 'synthetic' (fresh generated scenes), 'shards' (saved
-        `waymax_lite.io` shards) or 'womd' (WOMD TFRecords).
-      data_path: glob(s), comma-separated, of shard/WOMD files (train).
-      eval_data_path: glob of validation files for 'shards'/'womd' (default:
-        the first `eval_size` scenes of `data_path`, which training then skips).
-      synthetic_pool: 'synthetic' source: size of the fixed pool of generated
-        train-split scenes trained on for many epochs (generated once and
-        cached as ready samples); 0 generates fresh scenes every step (exact
-        but generation-bound: ~0.3 s per scene on one core).
-      cache_dir: where ready sample tables are cached ('' = ~/.cache/carplan_jax).
-      shuffle: shuffle finite sources every epoch.
-      prefetch: batches prepared ahead on the background thread.
-      num_workers: processes generating synthetic scenes (1 = in-process).
-      export_policy: write the policy-only params to `workdir/policy` at the end.
-      train_samples: 'synthetic' source: distinct training samples written once
-        to an on-disk sample store (`data.write_sample_store`) and reused by
-        later runs; 0 uses `synthetic_pool` instead.
-      windows_per_scene: samples per generated episode (91-step windows).
-      window_stride: steps between the windows of one episode.
-      scenes_per_shard: generated episodes per store shard.
-      closed_loop_every: steps between closed-loop validations on
-        `synthetic-dev` (0: none); with it the best checkpoint is the one with
-        the highest closed-loop AR[95:75] (ties: lower OR).
-      closed_loop_scenes: `synthetic-dev` scenes of each closed-loop validation.
-      closed_loop_batch_size: scenes per jitted rollout call.
-      closed_loop_agents: 'idm' (reactive) or 'log' (non-reactive) others.
-    """
-
-    batch_size: int = 32
-    num_steps: int = 5000
-    seed: int = 0
-    log_every: int = 50
-    eval_every: int = 500
-    ckpt_every: int = 500
-    keep_last: int = 3
-    keep_best: int = 1
-    best_metric: str = "val/ade"
-    eval_size: int = 128
-    eval_batch_size: int = 32
-    data_source: str = "synthetic"
-    data_path: str = ""
-    eval_data_path: str = ""
-    synthetic_pool: int = 2048
-    cache_dir: str = ""
-    shuffle: bool = True
-    prefetch: int = 4
-    num_workers: int = 1
-    export_policy: bool = True
-    train_samples: int = 0
-    windows_per_scene: int = 8
-    window_stride: int = 10
-    scenes_per_shard: int = 64
-    closed_loop_every: int = 0
-    closed_loop_scenes: int = 0
-    closed_loop_batch_size: int = 16
-    closed_loop_agents: str = "idm"
-
-    def __post_init__(self):
-        for name in ("batch_size", "num_steps", "log_every", "keep_last"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(
-                    f"TrainConfig.{name} must be a positive int, got {value!r}"
-                )
-        for name in (
-            "eval_every",
-            "ckpt_every",
-            "keep_best",
-            "eval_size",
-            "synthetic_pool",
-            "train_samples",
-            "closed_loop_every",
-            "closed_loop_scenes",
-        ):
-            if getattr(self, name) < 0:
-                raise ValueError(f"TrainConfig.{name} must be >= 0")
-        for name in (
-            "windows_per_scene",
-            "window_stride",
-            "scenes_per_shard",
-            "closed_loop_batch_size",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name} must be >= 1")
-        if self.closed_loop_agents not in ("idm", "log"):
-            raise ValueError("TrainConfig.closed_loop_agents must be 'idm' or 'log'")
-        if self.eval_batch_size < 1 or self.prefetch < 1 or self.num_workers < 1:
-            raise ValueError(
-                "TrainConfig.eval_batch_size, prefetch and num_workers must be >= 1"
-            )
-        if self.data_source not in DATA_SOURCES:
-            raise ValueError(
-                f"TrainConfig.data_source={self.data_source!r} not in {DATA_SOURCES}"
-            )
 
 
 class TrainingError(RuntimeError):
@@ -168,8 +68,8 @@ class NonFiniteLossError(TrainingError):
 
 
 # ----------------------------------------------------------------------------
-# Config plumbing (works with the placeholder sections of `config.py` until it
-# holds `optim.OptimConfig` and `TrainConfig` itself).
+# Config plumbing (a config's `optim`/`train` may also be plain dicts or other
+# dataclasses with the same fields, e.g. a stand-in config in tests).
 
 
 def _coerce(section: Any, cls: type) -> Any:
@@ -195,17 +95,6 @@ def optim_config(config: Any) -> optim.OptimConfig:
 def train_config(config: Any) -> TrainConfig:
     """The `TrainConfig` of an experiment config (converted if needed)."""
     return _coerce(getattr(config, "train", None), TrainConfig)
-
-
-def normalize_config(config: Any) -> Any:
-    """Returns `config` with its `optim`/`train` sections as the full classes.
-
-    Only possible once `ExperimentConfig`'s fields accept them (they are typed
-    loosely by dataclasses, so `dataclasses.replace` works either way).
-    """
-    return dataclasses.replace(
-        config, optim=optim_config(config), train=train_config(config)
-    )
 
 
 def config_to_dict(config: Any) -> dict[str, Any]:
@@ -253,304 +142,6 @@ def check_resume_config(saved: dict[str, Any], current: dict[str, Any]) -> list[
 
 # ----------------------------------------------------------------------------
 # The train step.
-
-LossFn = Callable[[Any, Any, jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
-
-
-def make_train_step(
-    loss_fn: LossFn,
-    tx: optax.GradientTransformation,
-    schedule: Callable[[Any], Any],
-) -> Callable[[train_state.TrainState, Any], tuple[train_state.TrainState, dict]]:
-    """Builds the pure train step (not jitted; see `jit_train_step`).
-
-    The step takes the key `fold_in(base_key, step)`, differentiates
-    `loss_fn(params, batch, key) -> (loss, metrics)`, and applies the optimizer.
-    If the loss or the gradient norm is not finite the parameters and optimizer
-    state are left unchanged (so the host can dump the pre-step state), the step
-    counter still advances.
-
-    Args:
-      loss_fn: scalar loss and a dict of scalar metrics (every loss term, and
-        optionally MoE expert-load statistics).
-      tx: the optimizer.
-      schedule: learning-rate schedule (logged as `lr`).
-
-    Returns:
-      `train_step(state, batch) -> (new_state, metrics)`; metrics contain the
-      loss function's metrics plus `loss`, `grad_norm`, `lr`.
-    """
-
-    def train_step(state: train_state.TrainState, batch: Any):
-        key = state.step_key()
-        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, batch, key
-        )
-        grad_norm = optax.tree.norm(grads)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
-        ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, old)
-        new_state = state.replace(
-            step=state.step + 1,
-            params=keep(params, state.params),
-            opt_state=keep(opt_state, state.opt_state),
-        )
-        metrics = dict(metrics)
-        metrics.update(loss=loss, grad_norm=grad_norm, lr=schedule(state.step))
-        return new_state, metrics
-
-    return train_step
-
-
-# ----------------------------------------------------------------------------
-# Devices.
-
-
-def maybe_initialize_distributed() -> bool:
-    """Calls `jax.distributed.initialize()` when multi-host env vars are set.
-
-    Recognised: `JAX_COORDINATOR_ADDRESS` (+ `JAX_NUM_PROCESSES`,
-    `JAX_PROCESS_ID`), or a cluster JAX auto-detects (SLURM with several tasks,
-    Open MPI). Returns True if initialised.
-    """
-    env = os.environ
-    if env.get("JAX_COORDINATOR_ADDRESS"):
-        jax.distributed.initialize(
-            coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
-            num_processes=int(env["JAX_NUM_PROCESSES"]),
-            process_id=int(env["JAX_PROCESS_ID"]),
-        )
-        return True
-    if (
-        int(env.get("SLURM_NTASKS", "1")) > 1
-        or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1
-    ):
-        jax.distributed.initialize()
-        return True
-    return False
-
-
-def make_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:
-    """A 1-D `('data',)` mesh over all (or the first `num_devices`) devices."""
-    n = jax.device_count() if num_devices is None else num_devices
-    # Auto axes: XLA propagates the batch sharding (no sharding-in-types rules
-    # for the model code to satisfy).
-    return jax.make_mesh(
-        (n,),
-        ("data",),
-        axis_types=(jax.sharding.AxisType.Auto,),
-        devices=jax.devices()[:n],
-    )
-
-
-def batch_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
-    """Leading (batch) axis split over `'data'`; the rest replicated."""
-    return NamedSharding(mesh, P("data"))
-
-
-def replicated(mesh: jax.sharding.Mesh) -> NamedSharding:
-    """Fully replicated over the mesh."""
-    return NamedSharding(mesh, P())
-
-
-def shard_batch(local_batch: Any, mesh: jax.sharding.Mesh) -> Any:
-    """Assembles this host's slice of the global batch into global sharded arrays."""
-    sharding = batch_sharding(mesh)
-    pc = jax.process_count()
-
-    def put(x):
-        x = np.asarray(x)
-        global_shape = (x.shape[0] * pc, *x.shape[1:])
-        return jax.make_array_from_process_local_data(sharding, x, global_shape)
-
-    return jax.tree.map(put, local_batch)
-
-
-def jit_train_step(step_fn: Callable, mesh: jax.sharding.Mesh) -> Callable:
-    """`jax.jit` of the step: donated state, replicated state, sharded batch."""
-    rep, bat = replicated(mesh), batch_sharding(mesh)
-    return jax.jit(
-        step_fn,
-        in_shardings=(rep, bat),
-        out_shardings=(rep, rep),
-        donate_argnums=0,
-    )
-
-
-# ----------------------------------------------------------------------------
-# The task: what to train on (the CarPLAN model by default; tests swap it).
-
-
-@dataclasses.dataclass(frozen=True)
-class Task:
-    """The model- and data-specific parts of a run.
-
-    Attributes:
-      init_params: `init_params(key) -> params` (all trainable params).
-      loss_fn: `loss_fn(params, batch, key) -> (loss, metrics)`.
-      eval_fn: `eval_fn(params, batch) -> {name: [B] per-example values}`,
-        pure (jitted by the loop); may be None (no validation).
-      train_batches: `train_batches(start_step) -> iterator` of this host's
-        batches for steps `start_step, start_step + 1, ...`.
-      eval_batches: `eval_batches() -> iterable` of `(batch, valid [B])` pairs
-        covering the fixed held-out set.
-      export_params: `export_params(params) -> params` written by the export
-        (the policy-only part).
-      closed_loop_fn: `closed_loop_fn(params) -> {'dev/AR[95:75]', ...}` host
-        floats (closed-loop validation on `synthetic-dev`), or None.
-    """
-
-    init_params: Callable[[jax.Array], Any]
-    loss_fn: LossFn
-    eval_fn: Callable[[Any, Any], dict[str, jax.Array]] | None
-    train_batches: Callable[[int], Iterator[Any]]
-    eval_batches: Callable[[], Iterable[tuple[Any, np.ndarray]]] | None
-    export_params: Callable[[Any], Any] = lambda params: params
-    closed_loop_fn: Callable[[Any], dict[str, float]] | None = None
-
-
-def open_loop_metrics(params: Any, batch: Any, config: Any) -> dict[str, Any]:
-    """Per-example open-loop validation metrics of the CarPLAN policy.
-
-    Args:
-      params: training params `{'policy', 'disp_head', ...}`.
-      batch: a `types.Batch` `(B, ...)`.
-      config: the experiment config.
-
-    Returns:
-      `{name: (value [B], weight [B])}`: `ade` / `fde` of the selected plan vs
-      the logged AV future, `min_ade` over all valid candidates (the fallback
-      when a scene has no reference line), `score_acc` (the top-scored candidate
-      is PLUTO's target mode; weight 0 without a target), every deterministic
-      loss term (`disp` = L_disp, ...), and MoE expert-load statistics
-      (`moe_load_max` / `moe_load_min`: the busiest / idlest expert's share of
-      routed assignments times E, 1 = balanced; `moe_entropy`: mean router
-      entropy).
-    """
-    from carplan_jax import losses, policy  # noqa: PLC0415
-
-    f, tg = batch.features, batch.targets
-    out, _ = policy.apply_net(params["policy"], f, config, deterministic=True)
-    gt = tg.av_future[..., :2]  # [B, T, 2]
-    valid = tg.av_future_valid  # [B, T]
-    n_valid = jnp.maximum(valid.sum(-1), 1)
-    has_future = valid.any(-1).astype(jnp.float32)
-    ones = jnp.ones_like(has_future)
-
-    chosen = policy.select(out)  # [B, T, 5]
-    err = jnp.linalg.norm(chosen[..., :2] - gt, axis=-1)
-    ade = jnp.sum(err * valid, -1) / n_valid
-    last = jnp.argmax(jnp.where(valid, jnp.arange(valid.shape[-1]), -1), -1)
-    fde = jnp.take_along_axis(err, last[:, None], -1)[:, 0]
-
-    mode_err = jnp.linalg.norm(out.trajectories[..., :2] - gt[:, None, None], axis=-1)
-    mode_ade = jnp.sum(mode_err * valid[:, None, None], -1) / n_valid[:, None, None]
-    mode_ade = jnp.where(out.mode_valid, mode_ade, jnp.inf).reshape(ade.shape[0], -1)
-    fb_err = jnp.linalg.norm(out.ref_free[..., :2] - gt, axis=-1)
-    fb_ade = jnp.sum(fb_err * valid, -1) / n_valid
-    min_ade = jnp.where(out.has_reference, mode_ade.min(-1), fb_ade)
-
-    r_star, k_star, has_target = losses.target_mode(tg, f, config)
-    r, k = out.logits.shape[-2:]
-    best = jnp.argmax(out.logits.reshape(-1, r * k), -1)
-    score_acc = (best == r_star * k + k_star).astype(jnp.float32)
-
-    metrics = {
-        "ade": (ade, has_future),
-        "fde": (fde, has_future),
-        "min_ade": (min_ade, has_future),
-        "score_acc": (score_acc, has_target.astype(jnp.float32)),
-    }
-    _, terms = losses.compute_loss(
-        params, batch, jax.random.key(0), config, deterministic=True
-    )
-    for name, value in terms.items():
-        if name in ("plan_ade", "mode_acc", "has_reference"):
-            continue
-        metrics[name] = (jnp.broadcast_to(value, ade.shape), ones)
-    metrics.update(_expert_load(out, ones))
-    return metrics
-
-
-def _expert_load(out: Any, ones: jax.Array) -> dict[str, Any]:
-    probs, sel = out.router_probs, out.router_selected  # [B, L, R, K, E]
-    if probs.ndim < 5 or probs.shape[1] == 0 or probs.shape[-1] == 0:
-        return {}
-    tok = out.mode_valid[:, None, :, :, None].astype(jnp.float32)  # [B,1,R,K,1]
-    e = probs.shape[-1]
-    # Batch-level loads (per layer), broadcast per example.
-    counts = jnp.sum(sel * tok, axis=(0, 2, 3))  # [L, E]
-    share = counts / jnp.maximum(counts.sum(-1, keepdims=True), 1.0) * e
-    ent = -jnp.sum(probs * jnp.log(jnp.maximum(probs, 1e-9)), -1)  # [B,L,R,K]
-    ent = jnp.sum(ent * tok[..., 0]) / jnp.maximum(tok.sum() * probs.shape[1], 1.0)
-    b = ones.shape
-    out = {
-        "moe_load_max": (jnp.broadcast_to(share.max(-1).mean(), b), ones),
-        "moe_load_min": (jnp.broadcast_to(share.min(-1).mean(), b), ones),
-        "moe_entropy": (jnp.broadcast_to(ent, b), ones),
-    }
-    # Per layer: the least-used expert's share of uniform load (1 = uniform).
-    for layer in range(share.shape[0]):
-        out[f"moe_load_min_l{layer}"] = (
-            jnp.broadcast_to(share[layer].min(), b),
-            ones,
-        )
-    return out
-
-
-def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
-    """The CarPLAN task: `policy.init_train` params, `losses.compute_loss`, data.
-
-    Args:
-      config: the experiment config.
-      cache_dir: overrides `train.cache_dir` (None: use the config's).
-    """
-    from carplan_jax import augment, losses, policy  # noqa: PLC0415
-
-    tcfg = train_config(config)
-    run_data = data.make_run_data(
-        tcfg,
-        config.features,
-        cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
-    )
-
-    def loss_fn(params, batch, key):
-        if config.augment.perturb_prob > 0:
-            k_aug, key = jax.random.split(key)
-            batch = augment.perturb_batch(batch, k_aug, config)
-        loss, metrics = losses.compute_loss(params, batch, key, config)
-        return loss, {k: v for k, v in metrics.items() if k != "loss"}
-
-    closed_loop_fn = None
-    if tcfg.closed_loop_every > 0 and tcfg.closed_loop_scenes > 0:
-        validator = None
-
-        def closed_loop_fn(params):
-            # Built on first use (dev scenes cached on disk), not at start-up.
-            nonlocal validator
-            from carplan_jax import evaluate  # noqa: PLC0415
-
-            if validator is None:
-                validator = evaluate.make_closed_loop_validator(
-                    config,
-                    tcfg.closed_loop_scenes,
-                    batch_size=tcfg.closed_loop_batch_size,
-                    agents=tcfg.closed_loop_agents,
-                    cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
-                )
-            return validator(jax.device_get(params["policy"]))
-
-    return Task(
-        closed_loop_fn=closed_loop_fn,
-        init_params=lambda key: policy.init_train(key, config),
-        loss_fn=loss_fn,
-        eval_fn=lambda params, batch: open_loop_metrics(params, batch, config),
-        train_batches=run_data.train_batches,
-        eval_batches=run_data.eval_batches,
-        export_params=lambda params: params["policy"],
-    )
-
 
 # ----------------------------------------------------------------------------
 # Logging helpers.
@@ -616,7 +207,7 @@ def evaluate(
     sums: dict[str, float] = {}
     weights: dict[str, float] = {}
     for batch, valid in batches:
-        out = jax.device_get(eval_step(params, shard_batch(batch, mesh)))
+        out = jax.device_get(eval_step(params, parallel.shard_batch(batch, mesh)))
         v_mask = np.asarray(valid, np.float64)
         for k, v in out.items():
             values, w = v if isinstance(v, tuple) else (v, 1.0)
@@ -646,8 +237,8 @@ def train(
     """Trains (or resumes training) and returns a summary.
 
     Args:
-      config: an `ExperimentConfig` (its `train`/`optim` sections may be the
-        placeholder classes of `config.py`; they are converted).
+      config: an `ExperimentConfig` (or any config whose `train` / `optim`
+        sections carry the fields of `config.TrainConfig` / `OptimConfig`).
       workdir: run directory; an existing checkpoint there is resumed.
       task: the model/data parts (default: `make_task(config)`).
       progress: show a tqdm progress bar.
@@ -662,12 +253,12 @@ def train(
     Raises:
       TrainingError: config/checkpoint mismatch, unreadable data, NaN loss.
     """
-    maybe_initialize_distributed()
+    parallel.maybe_initialize_distributed()
     tcfg, ocfg = train_config(config), optim_config(config)
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     cfg_dict = config_to_dict(config)
-    mesh = make_mesh(num_devices)
+    mesh = parallel.make_mesh(num_devices)
     if tcfg.batch_size % mesh.size:
         raise TrainingError(
             f"train.batch_size={tcfg.batch_size} must be divisible by the number "
@@ -678,10 +269,12 @@ def train(
 
     tx, schedule = optim.make_optimizer(ocfg, tcfg.num_steps)
     step_fn = jit_train_step(make_train_step(task.loss_fn, tx, schedule), mesh)
-    rep = replicated(mesh)
+    rep = parallel.replicated(mesh)
     eval_step = None
     if task.eval_fn is not None and task.eval_batches is not None:
-        eval_step = jax.jit(task.eval_fn, in_shardings=(rep, batch_sharding(mesh)))
+        eval_step = jax.jit(
+            task.eval_fn, in_shardings=(rep, parallel.batch_sharding(mesh))
+        )
 
     best_metric, best_mode = tcfg.best_metric, "min"
     if task.closed_loop_fn is not None and tcfg.closed_loop_every > 0:
@@ -727,7 +320,7 @@ def _run(
     progress,
     stop_after,
 ) -> dict[str, Any]:
-    rep = replicated(mesh)
+    rep = parallel.replicated(mesh)
     abstract = train_state.abstract(task.init_params, tx, tcfg.seed)
     abstract = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), abstract
@@ -753,7 +346,7 @@ def _run(
         log.write({"step": start_step, "event": "resume", "changes": notes})
 
     def put(batch):
-        return shard_batch(batch, mesh)
+        return parallel.shard_batch(batch, mesh)
 
     try:
         source = task.train_batches(start_step)
@@ -985,97 +578,3 @@ def export_selected_policy(
         params, out or workdir / "policy_best", saved_cfg
     )
     return path, int(step)
-
-
-# ----------------------------------------------------------------------------
-# CLI.
-
-
-def _build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="carplan train", description="Train CarPLAN (resumes automatically)."
-    )
-    p.add_argument(
-        "--config",
-        default="cpu",
-        help="preset name (paper, cpu, tiny) or configs/<name>.py",
-    )
-    p.add_argument("--workdir", required=True, help="run directory, e.g. runs/cpu")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, e.g. model.dim=64",
-    )
-    p.add_argument(
-        "--steps",
-        type=int,
-        default=None,
-        help="total training steps (= --set train.num_steps=N)",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
-
-
-def load_config(spec: str, overrides: Sequence[str]) -> Any:
-    """Loads a preset/file config and applies `--set` overrides.
-
-    Overrides of `optim.*`/`train.*` fields that the placeholder sections of
-    `config.py` lack are applied after converting the sections to the full
-    `optim.OptimConfig` / `TrainConfig`.
-    """
-    from carplan_jax import config as _config  # noqa: PLC0415
-
-    spec_path = pathlib.Path(spec)
-    if (
-        spec not in _config.PRESETS
-        and spec_path.suffix == ""
-        and not spec_path.exists()
-    ):
-        candidate = pathlib.Path("configs") / f"{spec}.py"
-        if candidate.exists():
-            spec = str(candidate)
-    elif spec_path.suffix == ".py" and spec_path.stem in _config.PRESETS:
-        if not spec_path.exists():
-            spec = spec_path.stem
-    cfg = _config.load_config(spec)
-    cfg = normalize_config(cfg)
-    return _config.override(cfg, list(overrides))
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """`carplan train --config <name|file> --workdir <dir> [--set k=v] [--steps N]`.
-
-    Returns:
-      Process exit status: 0 on success, 2 for a bad command line/config,
-      1 for a training error (data, checkpoint mismatch, NaN).
-    """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "train":
-        argv = argv[1:]
-    args = _build_parser().parse_args(argv)
-    overrides = list(args.overrides)
-    if args.steps is not None:
-        overrides.append(f"train.num_steps={args.steps}")
-    try:
-        cfg = load_config(args.config, overrides)
-    except (ValueError, TypeError) as e:
-        print(f"carplan train: bad config: {e}", file=sys.stderr)
-        return 2
-    try:
-        summary = train(cfg, args.workdir, progress=not args.no_progress)
-    except (TrainingError, checkpointing.CheckpointError, data.DataError) as e:
-        print(f"carplan train: error: {e}", file=sys.stderr)
-        return 1
-    print(
-        json.dumps(
-            {k: summary[k] for k in ("step", "val", "input_share", "samples_per_s")}
-        )
-    )
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

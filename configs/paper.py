@@ -16,5 +16,5 @@ def get_config() -> _config.ExperimentConfig:
         loss=_config.LossConfig(),
         optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=3000),
         augment=_config.AugmentConfig(perturb_prob=0.5),
-        train=_config.TrainConfig(batch_size=128, num_steps=200_000),
+        train=_config.TrainConfig(batch_size=128, num_steps=200_000, log_every=100),
     )

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from carplan_jax import ablate, train
+from carplan_jax import ablate, config, train
 
 
 def test_paired_bootstrap_known_differences():
@@ -122,7 +122,7 @@ def test_summarize_seed_stats_deltas_and_table():
 
 
 def test_tables_differ_only_in_their_switches():
-    cfg = lambda sets: train.config_to_dict(train.load_config("cpu", list(sets)))  # noqa: E731
+    cfg = lambda sets: train.config_to_dict(config.load_config("cpu", list(sets)))  # noqa: E731
     for table in ablate.TABLES.values():
         ref = cfg(table.variants[table.reference])
         for name, sets in table.variants.items():

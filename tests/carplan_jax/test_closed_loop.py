@@ -10,10 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from carplan_jax import checkpointing, evaluate, policy, train
+from carplan_jax import checkpointing, config, evaluate, policy, train
 from waymax_lite import synthetic
 
-TINY = train.load_config("tiny", [])
+TINY = config.load_config("tiny", [])
 
 
 @functools.cache

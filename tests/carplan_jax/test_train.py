@@ -20,7 +20,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from carplan_jax import checkpointing, data, optim, train, train_state
+from carplan_jax import (
+    checkpointing,
+    data,
+    optim,
+    parallel,
+    train,
+    train_cli,
+    train_state,
+    train_step,
+)
+from carplan_jax import config as _config
+from carplan_jax import task as task_lib
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 THIS = pathlib.Path(__file__).resolve()
@@ -60,7 +71,7 @@ class ToyConfig:
     )
 
 
-def toy_task(config: ToyConfig, sleep: float = 0.0, nan_at: int = -1) -> train.Task:
+def toy_task(config: ToyConfig, sleep: float = 0.0, nan_at: int = -1) -> task_lib.Task:
     tcfg = config.train
     width = config.model.width
 
@@ -114,7 +125,7 @@ def toy_task(config: ToyConfig, sleep: float = 0.0, nan_at: int = -1) -> train.T
             samples = [_example(10_000 + i) for i in range(s, s + tcfg.eval_batch_size)]
             yield data.stack(samples), np.ones(len(samples), bool)
 
-    return train.Task(
+    return task_lib.Task(
         init_params=init_params,
         loss_fn=loss_fn,
         eval_fn=eval_fn,
@@ -128,7 +139,7 @@ def _state_and_step(config=ToyConfig(), task=None):
     task = task or toy_task(config)
     tx, sched = optim.make_optimizer(config.optim, config.train.num_steps)
     state = train_state.init(task.init_params, tx, 0)
-    return state, train.make_train_step(task.loss_fn, tx, sched), task
+    return state, train_step.make_train_step(task.loss_fn, tx, sched), task
 
 
 def _read_log(workdir) -> list[dict]:
@@ -422,10 +433,10 @@ def _child_devices(out: str) -> None:
     for n in (1, 2):
         state, step_fn, task = _state_and_step(config)
         batch = next(task.train_batches(0))
-        mesh = train.make_mesh(n)
-        state = jax.device_put(state, train.replicated(mesh))
-        jitted = train.jit_train_step(step_fn, mesh)
-        sharded = train.shard_batch(batch, mesh)
+        mesh = parallel.make_mesh(n)
+        state = jax.device_put(state, parallel.replicated(mesh))
+        jitted = train_step.jit_train_step(step_fn, mesh)
+        sharded = parallel.shard_batch(batch, mesh)
         assert len(sharded["x"].sharding.device_set) == n
         losses = []
         for _ in range(3):
@@ -567,7 +578,7 @@ _TINY_SET = [
 def _child_carplan(workdir: str, out: str) -> None:
     """Tiny CarPLAN: 3 steps, then resume to 5 via the CLI."""
     sets = _TINY_SET + [f"train.cache_dir={workdir}/cache"]
-    cfg = train.load_config("tiny", sets)
+    cfg = _config.load_config("tiny", sets)
     run = pathlib.Path(workdir) / "run"
     t0 = time.perf_counter()
     first = train.train(cfg, run, progress=False, stop_after=3)
@@ -575,7 +586,7 @@ def _child_carplan(workdir: str, out: str) -> None:
     argv = ["train", "--config", "tiny", "--workdir", str(run), "--no-progress"]
     for item in sets:
         argv += ["--set", item]
-    rc = train.main(argv)
+    rc = train_cli.main(argv)
     t2 = time.perf_counter()
     # The same 5 steps without interruption: the same final state, bit for bit.
     full = pathlib.Path(workdir) / "full"
@@ -654,7 +665,7 @@ def test_tiny_carplan_trains_resumes_and_exports(tmp_path):
 
 
 def test_cli_rejects_a_bad_config_key(tmp_path, capsys):
-    rc = train.main(
+    rc = train_cli.main(
         [
             "train",
             "--config",
@@ -670,7 +681,7 @@ def test_cli_rejects_a_bad_config_key(tmp_path, capsys):
 
 
 def test_cli_reports_an_unreadable_data_path(tmp_path, capsys):
-    rc = train.main(
+    rc = train_cli.main(
         [
             "--config",
             "tiny",
@@ -690,25 +701,25 @@ def test_cli_reports_an_unreadable_data_path(tmp_path, capsys):
 def test_cli_config_mismatch_message_names_keys():
     from carplan_jax import config as _config
 
-    saved = train.config_to_dict(train.load_config("tiny", []))
+    saved = train.config_to_dict(_config.load_config("tiny", []))
     current = train.config_to_dict(
-        train.load_config("tiny", ["model.dim=32", "train.num_steps=99"])
+        _config.load_config("tiny", ["model.dim=32", "train.num_steps=99"])
     )
     with pytest.raises(
         train.TrainingError, match=r"model\.dim: checkpoint 16 != config 32"
     ):
         train.check_resume_config(saved, current)
     notes = train.check_resume_config(
-        saved, train.config_to_dict(train.load_config("tiny", ["train.num_steps=99"]))
+        saved, train.config_to_dict(_config.load_config("tiny", ["train.num_steps=99"]))
     )
     assert notes == ["train.num_steps: 10 -> 99"]
     assert _config.PRESETS
 
 
 def test_load_config_accepts_names_and_paths():
-    a = train.load_config("tiny", [])
-    b = train.load_config("configs/tiny.py", [])
-    c = train.load_config(str(ROOT / "configs" / "tiny.py"), ["train.seed=3"])
+    a = _config.load_config("tiny", [])
+    b = _config.load_config("configs/tiny.py", [])
+    c = _config.load_config(str(ROOT / "configs" / "tiny.py"), ["train.seed=3"])
     assert a == b and c.train.seed == 3
     assert isinstance(a.train, train.TrainConfig)
     assert isinstance(a.optim, optim.OptimConfig)

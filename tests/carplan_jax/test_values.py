@@ -14,7 +14,7 @@ import pytest
 from carplan_jax import config as C
 from carplan_jax import losses as L
 from carplan_jax import policy as P
-from carplan_jax import train, types
+from carplan_jax import task, types
 from carplan_jax.model import layers, moe
 
 # ------------------------------------------------------------------ MoE routing
@@ -320,7 +320,7 @@ def test_open_loop_metrics_on_hand_made_plans(tiny_params, tiny_item, tiny_cfg):
 
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(P, "apply_net", fake)
-        m = jax.jit(lambda p, b: train.open_loop_metrics(p, b, tiny_cfg))(
+        m = jax.jit(lambda p, b: task.open_loop_metrics(p, b, tiny_cfg))(
             tiny_params, batch
         )
     # Sample 0 selects k = 2: error 0.3 * step over 80 steps.

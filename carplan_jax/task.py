@@ -1,0 +1,189 @@
+"""The training task: what a run trains (the CarPLAN model by default; tests swap
+in stand-ins): parameter init, the loss with its augmentation, open-loop and
+closed-loop validation, the data streams and the export.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from carplan_jax import data
+from carplan_jax.train_step import LossFn
+
+__all__ = ["Task", "make_task", "open_loop_metrics"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """The model- and data-specific parts of a run.
+
+    Attributes:
+      init_params: `init_params(key) -> params` (all trainable params).
+      loss_fn: `loss_fn(params, batch, key) -> (loss, metrics)`.
+      eval_fn: `eval_fn(params, batch) -> {name: [B] per-example values}`,
+        pure (jitted by the loop); may be None (no validation).
+      train_batches: `train_batches(start_step) -> iterator` of this host's
+        batches for steps `start_step, start_step + 1, ...`.
+      eval_batches: `eval_batches() -> iterable` of `(batch, valid [B])` pairs
+        covering the fixed held-out set.
+      export_params: `export_params(params) -> params` written by the export
+        (the policy-only part).
+      closed_loop_fn: `closed_loop_fn(params) -> {'dev/AR[95:75]', ...}` host
+        floats (closed-loop validation on `synthetic-dev`), or None.
+    """
+
+    init_params: Callable[[jax.Array], Any]
+    loss_fn: LossFn
+    eval_fn: Callable[[Any, Any], dict[str, jax.Array]] | None
+    train_batches: Callable[[int], Iterator[Any]]
+    eval_batches: Callable[[], Iterable[tuple[Any, np.ndarray]]] | None
+    export_params: Callable[[Any], Any] = lambda params: params
+    closed_loop_fn: Callable[[Any], dict[str, float]] | None = None
+
+
+def open_loop_metrics(params: Any, batch: Any, config: Any) -> dict[str, Any]:
+    """Per-example open-loop validation metrics of the CarPLAN policy.
+
+    Args:
+      params: training params `{'policy', 'disp_head', ...}`.
+      batch: a `types.Batch` `(B, ...)`.
+      config: the experiment config.
+
+    Returns:
+      `{name: (value [B], weight [B])}`: `ade` / `fde` of the selected plan vs
+      the logged AV future, `min_ade` over all valid candidates (the fallback
+      when a scene has no reference line), `score_acc` (the top-scored candidate
+      is PLUTO's target mode; weight 0 without a target), every deterministic
+      loss term (`disp` = L_disp, ...), and MoE expert-load statistics
+      (`moe_load_max` / `moe_load_min`: the busiest / idlest expert's share of
+      routed assignments times E, 1 = balanced; `moe_entropy`: mean router
+      entropy).
+    """
+    from carplan_jax import losses, policy  # noqa: PLC0415
+
+    f, tg = batch.features, batch.targets
+    out, _ = policy.apply_net(params["policy"], f, config, deterministic=True)
+    gt = tg.av_future[..., :2]  # [B, T, 2]
+    valid = tg.av_future_valid  # [B, T]
+    n_valid = jnp.maximum(valid.sum(-1), 1)
+    has_future = valid.any(-1).astype(jnp.float32)
+    ones = jnp.ones_like(has_future)
+
+    chosen = policy.select(out)  # [B, T, 5]
+    err = jnp.linalg.norm(chosen[..., :2] - gt, axis=-1)
+    ade = jnp.sum(err * valid, -1) / n_valid
+    last = jnp.argmax(jnp.where(valid, jnp.arange(valid.shape[-1]), -1), -1)
+    fde = jnp.take_along_axis(err, last[:, None], -1)[:, 0]
+
+    mode_err = jnp.linalg.norm(out.trajectories[..., :2] - gt[:, None, None], axis=-1)
+    mode_ade = jnp.sum(mode_err * valid[:, None, None], -1) / n_valid[:, None, None]
+    mode_ade = jnp.where(out.mode_valid, mode_ade, jnp.inf).reshape(ade.shape[0], -1)
+    fb_err = jnp.linalg.norm(out.ref_free[..., :2] - gt, axis=-1)
+    fb_ade = jnp.sum(fb_err * valid, -1) / n_valid
+    min_ade = jnp.where(out.has_reference, mode_ade.min(-1), fb_ade)
+
+    r_star, k_star, has_target = losses.target_mode(tg, f, config)
+    r, k = out.logits.shape[-2:]
+    best = jnp.argmax(out.logits.reshape(-1, r * k), -1)
+    score_acc = (best == r_star * k + k_star).astype(jnp.float32)
+
+    metrics = {
+        "ade": (ade, has_future),
+        "fde": (fde, has_future),
+        "min_ade": (min_ade, has_future),
+        "score_acc": (score_acc, has_target.astype(jnp.float32)),
+    }
+    _, terms = losses.compute_loss(
+        params, batch, jax.random.key(0), config, deterministic=True
+    )
+    for name, value in terms.items():
+        if name in ("plan_ade", "mode_acc", "has_reference"):
+            continue
+        metrics[name] = (jnp.broadcast_to(value, ade.shape), ones)
+    metrics.update(_expert_load(out, ones))
+    return metrics
+
+
+def _expert_load(out: Any, ones: jax.Array) -> dict[str, Any]:
+    probs, sel = out.router_probs, out.router_selected  # [B, L, R, K, E]
+    if probs.ndim < 5 or probs.shape[1] == 0 or probs.shape[-1] == 0:
+        return {}
+    tok = out.mode_valid[:, None, :, :, None].astype(jnp.float32)  # [B,1,R,K,1]
+    e = probs.shape[-1]
+    # Batch-level loads (per layer), broadcast per example.
+    counts = jnp.sum(sel * tok, axis=(0, 2, 3))  # [L, E]
+    share = counts / jnp.maximum(counts.sum(-1, keepdims=True), 1.0) * e
+    ent = -jnp.sum(probs * jnp.log(jnp.maximum(probs, 1e-9)), -1)  # [B,L,R,K]
+    ent = jnp.sum(ent * tok[..., 0]) / jnp.maximum(tok.sum() * probs.shape[1], 1.0)
+    b = ones.shape
+    out = {
+        "moe_load_max": (jnp.broadcast_to(share.max(-1).mean(), b), ones),
+        "moe_load_min": (jnp.broadcast_to(share.min(-1).mean(), b), ones),
+        "moe_entropy": (jnp.broadcast_to(ent, b), ones),
+    }
+    # Per layer: the least-used expert's share of uniform load (1 = uniform).
+    for layer in range(share.shape[0]):
+        out[f"moe_load_min_l{layer}"] = (
+            jnp.broadcast_to(share[layer].min(), b),
+            ones,
+        )
+    return out
+
+
+def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
+    """The CarPLAN task: `policy.init_train` params, `losses.compute_loss`, data.
+
+    Args:
+      config: the experiment config.
+      cache_dir: overrides `train.cache_dir` (None: use the config's).
+    """
+    from carplan_jax import augment, losses, policy  # noqa: PLC0415
+
+    tcfg = config.train
+    run_data = data.make_run_data(
+        tcfg,
+        config.features,
+        cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
+    )
+
+    def loss_fn(params, batch, key):
+        if config.augment.perturb_prob > 0:
+            k_aug, key = jax.random.split(key)
+            batch = augment.perturb_batch(batch, k_aug, config)
+        loss, metrics = losses.compute_loss(params, batch, key, config)
+        return loss, {k: v for k, v in metrics.items() if k != "loss"}
+
+    closed_loop_fn = None
+    if tcfg.closed_loop_every > 0 and tcfg.closed_loop_scenes > 0:
+        validator = None
+
+        def closed_loop_fn(params):
+            # Built on first use (dev scenes cached on disk), not at start-up.
+            nonlocal validator
+            from carplan_jax import evaluate  # noqa: PLC0415
+
+            if validator is None:
+                validator = evaluate.make_closed_loop_validator(
+                    config,
+                    tcfg.closed_loop_scenes,
+                    batch_size=tcfg.closed_loop_batch_size,
+                    agents=tcfg.closed_loop_agents,
+                    cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
+                )
+            return validator(jax.device_get(params["policy"]))
+
+    return Task(
+        closed_loop_fn=closed_loop_fn,
+        init_params=lambda key: policy.init_train(key, config),
+        loss_fn=loss_fn,
+        eval_fn=lambda params, batch: open_loop_metrics(params, batch, config),
+        train_batches=run_data.train_batches,
+        eval_batches=run_data.eval_batches,
+        export_params=lambda params: params["policy"],
+    )
