@@ -329,6 +329,9 @@ def export_policy(
       path: output directory (created; an existing export is replaced).
       config: JSON-serialisable experiment config saved as `config.json`.
 
+    With several processes every one must call it (orbax synchronises them);
+    process 0 writes.
+
     Returns:
       The absolute export directory.
     """
@@ -339,7 +342,8 @@ def export_policy(
     with ocp.StandardCheckpointer() as ckptr:
         ckptr.save(path / _POLICY_ITEM, policy, force=True)
         ckptr.wait_until_finished()
-    (path / _POLICY_CONFIG).write_text(json.dumps(config or {}, indent=2))
+    if jax.process_index() == 0:
+        (path / _POLICY_CONFIG).write_text(json.dumps(config or {}, indent=2))
     return path
 
 

@@ -17,6 +17,8 @@ from jax.sharding import PartitionSpec as P
 
 __all__ = [
     "batch_sharding",
+    "gather_hosts",
+    "local_data",
     "make_mesh",
     "maybe_initialize_distributed",
     "replicated",
@@ -29,8 +31,10 @@ def maybe_initialize_distributed() -> bool:
 
     Recognised: `JAX_COORDINATOR_ADDRESS` (+ `JAX_NUM_PROCESSES`,
     `JAX_PROCESS_ID`), or a cluster JAX auto-detects (SLURM with several tasks,
-    Open MPI). Returns True if initialised.
+    Open MPI). Returns True if initialised (here or before, by the caller).
     """
+    if jax.distributed.is_initialized():
+        return True
     env = os.environ
     if env.get("JAX_COORDINATOR_ADDRESS"):
         jax.distributed.initialize(
@@ -69,6 +73,31 @@ def batch_sharding(mesh: jax.sharding.Mesh) -> NamedSharding:
 def replicated(mesh: jax.sharding.Mesh) -> NamedSharding:
     """Fully replicated over the mesh."""
     return NamedSharding(mesh, P())
+
+
+def local_data(tree: Any) -> Any:
+    """Host numpy copies: the whole value where this process holds it (fully
+    addressable or replicated arrays), else this process's rows, in order."""
+
+    def get(x):
+        if not isinstance(x, jax.Array):
+            return np.asarray(x)
+        if x.is_fully_addressable or x.is_fully_replicated:
+            return np.asarray(x)
+        shards = sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)
+        return np.concatenate([np.asarray(s.data) for s in shards], axis=0)
+
+    return jax.tree.map(get, tree)
+
+
+def gather_hosts(x: np.ndarray) -> np.ndarray:
+    """Every process's `x` concatenated along axis 0 in process order (the
+    global batch from the host slices); `x` itself with one process."""
+    if jax.process_count() == 1:
+        return np.asarray(x)
+    from jax.experimental import multihost_utils  # noqa: PLC0415
+
+    return np.asarray(multihost_utils.process_allgather(np.asarray(x), tiled=True))
 
 
 def shard_batch(local_batch: Any, mesh: jax.sharding.Mesh) -> Any:

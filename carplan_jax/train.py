@@ -202,13 +202,14 @@ def evaluate(
     """Weighted means of per-example validation metrics over the held-out set.
 
     `eval_step(params, batch)` returns `{name: values [B]}` or
-    `{name: (values [B], weights [B])}`; padded examples (valid False) count 0.
+    `{name: (values [B], weights [B])}` for the global batch (replicated);
+    `valid` is this host's slice of the padding mask (padded examples count 0).
     """
     sums: dict[str, float] = {}
     weights: dict[str, float] = {}
     for batch, valid in batches:
         out = jax.device_get(eval_step(params, parallel.shard_batch(batch, mesh)))
-        v_mask = np.asarray(valid, np.float64)
+        v_mask = parallel.gather_hosts(np.asarray(valid, np.float64))
         for k, v in out.items():
             values, w = v if isinstance(v, tuple) else (v, 1.0)
             w = np.broadcast_to(np.asarray(w, np.float64), v_mask.shape) * v_mask
@@ -272,8 +273,12 @@ def train(
     rep = parallel.replicated(mesh)
     eval_step = None
     if task.eval_fn is not None and task.eval_batches is not None:
+        # Replicated outputs: every host sees the whole batch's values (a
+        # batch-sharded output could not be fetched across hosts).
         eval_step = jax.jit(
-            task.eval_fn, in_shardings=(rep, parallel.batch_sharding(mesh))
+            task.eval_fn,
+            in_shardings=(rep, parallel.batch_sharding(mesh)),
+            out_shardings=rep,
         )
 
     best_metric, best_mode = tcfg.best_metric, "min"
@@ -442,7 +447,7 @@ def _run(
                 timed_steps += 1
             bad = _nonfinite_terms(metrics)
             if bad:
-                host_batch = jax.device_get(batch)
+                host_batch = parallel.local_data(batch)
                 dump = _dump_nonfinite(
                     workdir, step - 1, state.params, host_batch, metrics
                 )
@@ -495,7 +500,9 @@ def _run(
         if bar is not None:
             bar.close()
     checkpointing.wait(manager)
-    if tcfg.export_policy and is_main:
+    # Every process takes part (orbax's writes synchronise the hosts; the
+    # primary one writes the files).
+    if tcfg.export_policy:
         checkpointing.export_policy(
             task.export_params(jax.device_get(state.params)),
             workdir / "policy",
