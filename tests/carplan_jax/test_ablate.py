@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -144,10 +148,8 @@ _TINY_STUDY = [
 ]
 
 
-@pytest.mark.slow
-def test_tiny_study_trains_two_variants_writes_table_and_resumes(tmp_path, monkeypatch):
-    work = tmp_path / "study"
-    kwargs = dict(
+def _study_kwargs(tmp_path: pathlib.Path) -> dict:
+    return dict(
         config="tiny",
         overrides=[*_TINY_STUDY, f"train.cache_dir={tmp_path / 'cache'}"],
         seeds=(0,),
@@ -159,7 +161,24 @@ def test_tiny_study_trains_two_variants_writes_table_and_resumes(tmp_path, monke
         cost_seconds=0.0,
         progress=False,
     )
-    out = ablate.run_ablation("A", work, **kwargs)
+
+
+@pytest.mark.slow
+def test_tiny_study_trains_two_variants_writes_table_and_resumes(tmp_path, monkeypatch):
+    work = tmp_path / "study"
+    # The study itself in a child process with XLA's slow passes off (it only
+    # compiles: two tiny train steps and two closed-loop rollouts).
+    root = pathlib.Path(__file__).resolve().parents[2]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAX_DISABLE_MOST_OPTIMIZATIONS="1")
+    env["PYTHONPATH"] = f"{root}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    subprocess.run(
+        [sys.executable, __file__, str(tmp_path)],
+        env=env,
+        cwd=root,
+        check=True,
+        timeout=1200,
+    )
+    out = json.loads((work / "table.json").read_text())
     rows = out["modes"]["log"]
     assert list(rows) == ["Baseline", "CarPLAN"]
     for name, slug in (("Baseline", "baseline"), ("CarPLAN", "carplan")):
@@ -182,11 +201,17 @@ def test_tiny_study_trains_two_variants_writes_table_and_resumes(tmp_path, monke
     def boom(*a, **k):
         raise AssertionError("recomputed a finished run")
 
-    monkeypatch.setattr(train, "train", boom)
-    from carplan_jax import evaluate
+    from carplan_jax import cost, evaluate
 
+    monkeypatch.setattr(train, "train", boom)
     monkeypatch.setattr(evaluate, "evaluate_carplan", boom)
-    again = ablate.run_ablation("A", work, **kwargs)
+    monkeypatch.setattr(cost, "policy_cost", boom)
+    again = ablate.run_ablation("A", work, **_study_kwargs(tmp_path))
     assert json.dumps(again["modes"], sort_keys=True) == json.dumps(
         out["modes"], sort_keys=True
     )
+
+
+if __name__ == "__main__":
+    base = pathlib.Path(sys.argv[1])
+    ablate.run_ablation("A", base / "study", **_study_kwargs(base))
