@@ -375,7 +375,13 @@ class TrainConfig:
       cache_dir: where ready sample tables are cached ('' = ~/.cache/carplan_jax).
       shuffle: shuffle finite sources every epoch.
       prefetch: batches prepared ahead on the background thread.
-      num_workers: processes generating synthetic scenes (1 = in-process).
+      num_workers: processes generating synthetic scenes, or decoding and
+        building samples of a stream (1 = in-process).
+      stream: 'shards' / 'womd': stream `data_path` (file-sharded, shuffled,
+        bounded memory, exact resume; `carplan_jax.stream`) instead of loading
+        it whole into memory and caching it as one sample table. Use it for
+        anything larger than a few thousand scenarios.
+      shuffle_buffer: records in the stream's shuffle buffer.
       export_policy: write the policy-only params to `workdir/policy` at the end.
       train_samples: 'synthetic' source: distinct training samples written once
         to an on-disk sample store (`data.write_sample_store`) and reused by
@@ -410,6 +416,8 @@ class TrainConfig:
     shuffle: bool = True
     prefetch: int = 4
     num_workers: int = 1
+    stream: bool = False
+    shuffle_buffer: int = 1024
     export_policy: bool = True
     train_samples: int = 0
     windows_per_scene: int = 8
@@ -436,6 +444,7 @@ class TrainConfig:
             "train_samples",
             "closed_loop_every",
             "closed_loop_scenes",
+            "shuffle_buffer",
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"TrainConfig.{name} must be >= 0")
@@ -456,6 +465,11 @@ class TrainConfig:
         if self.data_source not in DATA_SOURCES:
             raise ValueError(
                 f"TrainConfig.data_source={self.data_source!r} not in {DATA_SOURCES}"
+            )
+        if self.stream and self.data_source == "synthetic":
+            raise ValueError(
+                "TrainConfig.stream needs data_source 'shards' or 'womd' (synthetic "
+                "scenes are generated or read from the sample store)"
             )
 
 

@@ -43,6 +43,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from carplan_jax import stream as _stream
+
 # Indices below this value in the training split are the held-out validation set.
 HOLDOUT_SIZE = 1 << 16
 TRAIN_SPLIT = "synthetic-train"
@@ -236,9 +238,16 @@ class Prefetcher(Iterator[Any]):
         return item
 
     def close(self) -> None:
-        """Stops the producer thread (pending batches are dropped)."""
+        """Stops the producer thread (pending batches are dropped).
+
+        A generator source is closed too once the thread has stopped, so that
+        its `finally` (e.g. a stream's worker pool shutdown) runs now.
+        """
         self._stop.set()
         self._thread.join(timeout=5.0)
+        close = getattr(self._source, "close", None)
+        if close is not None and not self._thread.is_alive():
+            close()
 
     def __enter__(self) -> Prefetcher:
         return self
@@ -394,6 +403,34 @@ def load_shard_states(pattern: str) -> list[Any]:
             raise DataError(f"cannot read shard {path}: {e}") from e
         states.extend(_unstack_states(batched))
     return states
+
+
+def leading_states(
+    pattern: str, kind: str, n: int, dataset_config: Any = None
+) -> list[Any]:
+    """The first `n` scenarios of the sorted files of `pattern`, read lazily.
+
+    Only the files that hold them are read: a validation set of `n` scenes
+    from a glob of any size.
+    """
+    import itertools  # noqa: PLC0415
+
+    from waymax_lite import io  # noqa: PLC0415
+    from waymax_lite.config import DatasetConfig  # noqa: PLC0415
+
+    paths = expand_paths(pattern)
+    if kind == "shards":
+        states: list[Any] = []
+        for path in paths:
+            if len(states) >= n:
+                break
+            states.extend(load_shard_states(path))
+        return states[:n]
+    cfg = DatasetConfig() if dataset_config is None else dataset_config
+    try:
+        return list(itertools.islice(io.load_womd(paths, cfg), n))
+    except (OSError, ValueError) as e:
+        raise DataError(f"cannot read WOMD data {pattern!r}: {e}") from e
 
 
 def load_womd_states(pattern: str, dataset_config: Any = None) -> list[Any]:
@@ -871,6 +908,7 @@ def make_run_data(
         eval_n = -(-eval_n // ebs) * ebs
     eval_table: SampleTable | None = None
     train_table: SampleTable | SampleStore | None = None
+    stream_spec: _stream.StreamSpec | None = None
     syn_key = {"synthetic": repr(synthetic_config)}
 
     if tc.data_source == "synthetic":
@@ -925,28 +963,63 @@ def make_run_data(
 
         skip = 0 if tc.eval_data_path else eval_n
         key = {"path": tc.data_path, "files": _file_stamps(tc.data_path), "skip": skip}
-        train_table = _table(
-            f"{tc.data_source}-train",
-            key,
-            lambda: states_of_data_path()[skip:],
-            builder,
-            cache_dir,
-        )
+        if tc.stream:
+            stream_spec = _stream.StreamSpec(
+                tuple(expand_paths(tc.data_path)),
+                tc.data_source,
+                seed=tc.seed,
+                buffer=tc.shuffle_buffer,
+                shuffle=tc.shuffle,
+                skip=skip,
+                check_crc=getattr(dataset_config, "check_crc", True),
+            )
+        else:
+            train_table = _table(
+                f"{tc.data_source}-train",
+                key,
+                lambda: states_of_data_path()[skip:],
+                builder,
+                cache_dir,
+            )
         if tc.eval_data_path:
             ekey = {"path": tc.eval_data_path, "files": _file_stamps(tc.eval_data_path)}
             eval_source = (
                 f"{tc.data_source}-val",
                 {**ekey, "n": eval_n},
-                lambda: load(tc.eval_data_path)[:eval_n],
+                lambda: leading_states(
+                    tc.eval_data_path, tc.data_source, eval_n, dataset_config
+                ),
             )
         else:
             eval_source = (
                 f"{tc.data_source}-holdout",
                 {**key, "n": eval_n},
-                lambda: states_of_data_path()[:eval_n],
+                lambda: leading_states(
+                    tc.data_path, tc.data_source, eval_n, dataset_config
+                ),
             )
 
     def train_batches(start_step: int) -> Iterator[Any]:
+        if stream_spec is not None:
+            pi = jax.process_index() if process_index is None else process_index
+            pc = jax.process_count() if process_count is None else process_count
+            if tc.batch_size % pc:
+                raise DataError(
+                    f"global batch size {tc.batch_size} must be divisible by the "
+                    f"number of processes {pc}"
+                )
+            yield from _stream.stream_batches(
+                stream_spec,
+                feature_config,
+                tc.batch_size // pc,
+                start_step,
+                dataset_config=dataset_config,
+                num_workers=workers,
+                process_index=pi,
+                process_count=pc,
+                cache_dir=cache_dir,
+            )
+            return
         step = start_step
         n = None if train_table is None else len(train_table)
         while True:

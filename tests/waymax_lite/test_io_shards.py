@@ -120,3 +120,11 @@ def test_missing_array(shard, tmp_path):
         io.read_shard(bad)
     with pytest.raises(io.DataError, match="no such file"):
         io.read_shard(tmp_path / "absent.npz")
+
+
+def test_shard_size_reads_the_metadata_only(states, shard, tmp_path):
+    assert io.shard_size(shard) == len(states)
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(io.DataError, match="bad.npz"):
+        io.shard_size(bad)

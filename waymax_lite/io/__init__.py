@@ -24,12 +24,14 @@ from waymax_lite import datatypes as _dt
 from waymax_lite.config import DatasetConfig
 from waymax_lite.io._common import TruncationWarning
 from waymax_lite.io.errors import DataError
-from waymax_lite.io.shards import read_shard, write_shard
+from waymax_lite.io.shards import read_shard, shard_size, write_shard
 from waymax_lite.io.tfrecord import (
     expand_paths,
     iter_records,
     masked_crc32c,
+    read_record_at,
     read_tfrecord,
+    record_offsets,
     write_tfrecord,
 )
 from waymax_lite.io.womd_example import (
@@ -57,9 +59,12 @@ __all__ = [
     "load_womd_bytes",
     "load_womd_example_bytes",
     "masked_crc32c",
+    "read_record_at",
     "read_shard",
     "read_tfrecord",
+    "record_offsets",
     "resample_polyline",
+    "shard_size",
     "write_shard",
     "write_tfrecord",
 ]

@@ -135,6 +135,29 @@ def write_shard(
 _READ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError, KeyError)
 
 
+def shard_size(path: str | os.PathLike) -> int:
+    """The number of scenarios in a shard, from its metadata alone.
+
+    Raises:
+      DataError: unreadable file or bad metadata (the message names the file).
+    """
+    path = os.fspath(path)
+    try:
+        npz = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise DataError("no such file", path, None, "path") from None
+    except _READ_ERRORS as e:
+        raise DataError(f"not a readable shard: {e}", path, None, "<zip>") from None
+    with npz:
+        try:
+            meta = json.loads(bytes(npz[_META]).decode())
+            if meta.get("format") != FORMAT:
+                raise ValueError(f"format {meta.get('format')!r}")
+            return int(meta["arrays"]["timestep"]["shape"][0])
+        except Exception as e:  # noqa: BLE001 - any failure means a bad record
+            raise DataError(f"bad shard metadata: {e}", path, None, _META) from None
+
+
 def read_shard(
     path: str | os.PathLike,
 ) -> tuple[dt.SimulatorState, dict[str, np.ndarray]]:

@@ -32,6 +32,47 @@ def masked_crc32c(data: bytes) -> int:
     return ((((crc >> 15) | (crc << 17)) & 0xFFFFFFFF) + _MASK_DELTA) & 0xFFFFFFFF
 
 
+def _read_record(f, size: int, path: str, index: int, check_crc: bool) -> bytes | None:
+    """Reads the record at `f`'s position (None at a clean end of file)."""
+    header = f.read(_HEADER.size)
+    if not header:
+        return None
+    if len(header) < _HEADER.size:
+        raise DataError(
+            f"truncated file: {len(header)} of {_HEADER.size} header bytes",
+            path,
+            index,
+            "length",
+        )
+    length, length_crc = _HEADER.unpack(header)
+    if check_crc and masked_crc32c(header[:8]) != length_crc:
+        raise DataError(
+            "length checksum mismatch (corrupt file)", path, index, "length_crc"
+        )
+    # Bounded by what is left of the file: with check_crc=False a corrupt
+    # length must give a DataError, not a huge allocation.
+    left = size - f.tell()
+    data = f.read(min(length, left))
+    if len(data) < length:
+        raise DataError(
+            f"truncated file or corrupt length field: {len(data)} of "
+            f"{length} data bytes left in the file",
+            path,
+            index,
+            "data",
+        )
+    footer = f.read(_FOOTER.size)
+    if len(footer) < _FOOTER.size:
+        raise DataError(
+            "truncated file: missing data checksum", path, index, "data_crc"
+        )
+    if check_crc and masked_crc32c(data) != _FOOTER.unpack(footer)[0]:
+        raise DataError(
+            "data checksum mismatch (corrupt file)", path, index, "data_crc"
+        )
+    return data
+
+
 def read_tfrecord(path: PathLike, check_crc: bool = True) -> Iterator[bytes]:
     """Yields the payload of every record of one TFRecord file, lazily.
 
@@ -48,10 +89,29 @@ def read_tfrecord(path: PathLike, check_crc: bool = True) -> Iterator[bytes]:
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
         index = 0
-        while True:
+        while (data := _read_record(f, size, path, index, check_crc)) is not None:
+            yield data
+            index += 1
+
+
+def record_offsets(path: PathLike, check_crc: bool = True) -> list[int]:
+    """The byte offset of every record of one TFRecord file.
+
+    A scan of the record headers only (one seek per record, no payload read), so
+    that `read_record_at` can fetch any record later.
+
+    Raises:
+      DataError: a truncated file or a corrupt length field (file, record, field).
+    """
+    path = os.fspath(path)
+    offsets: list[int] = []
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        pos = 0
+        while pos < size:
+            f.seek(pos)
             header = f.read(_HEADER.size)
-            if not header:
-                return
+            index = len(offsets)
             if len(header) < _HEADER.size:
                 raise DataError(
                     f"truncated file: {len(header)} of {_HEADER.size} header bytes",
@@ -64,29 +124,39 @@ def read_tfrecord(path: PathLike, check_crc: bool = True) -> Iterator[bytes]:
                 raise DataError(
                     "length checksum mismatch (corrupt file)", path, index, "length_crc"
                 )
-            # Bounded by what is left of the file: with check_crc=False a corrupt
-            # length must give a DataError, not a huge allocation.
-            left = size - f.tell()
-            data = f.read(min(length, left))
-            if len(data) < length:
+            end = pos + _HEADER.size + length + _FOOTER.size
+            if end > size:
                 raise DataError(
-                    f"truncated file or corrupt length field: {len(data)} of "
-                    f"{length} data bytes left in the file",
+                    f"truncated file or corrupt length field: record of {length} "
+                    f"bytes runs {end - size} bytes past the end of the file",
                     path,
                     index,
                     "data",
                 )
-            footer = f.read(_FOOTER.size)
-            if len(footer) < _FOOTER.size:
-                raise DataError(
-                    "truncated file: missing data checksum", path, index, "data_crc"
-                )
-            if check_crc and masked_crc32c(data) != _FOOTER.unpack(footer)[0]:
-                raise DataError(
-                    "data checksum mismatch (corrupt file)", path, index, "data_crc"
-                )
-            yield data
-            index += 1
+            offsets.append(pos)
+            pos = end
+    return offsets
+
+
+def read_record_at(
+    path: PathLike, offset: int, index: int | None = None, check_crc: bool = True
+) -> bytes:
+    """The payload of the record that starts at byte `offset` (see `record_offsets`).
+
+    Raises:
+      DataError: no record there, truncation or a checksum mismatch; `index`
+        (the record's number in the file) is named in the message.
+    """
+    path = os.fspath(path)
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        f.seek(offset)
+        data = _read_record(f, size, path, index, check_crc)
+    if data is None:
+        raise DataError(
+            f"no record at byte {offset} (end of file)", path, index, "length"
+        )
+    return data
 
 
 def expand_paths(paths_or_glob: PathLike | Iterable[PathLike]) -> list[str]:
