@@ -1,19 +1,37 @@
-"""Input-pipeline benchmark: `data.Prefetcher` waiting and producer time, JSON out.
+"""Input-pipeline benchmark, JSON out.
 
-A producer that sleeps `--delay` seconds per batch, consumed as fast as possible
-(the consumer then waits about `delay` per batch) and with a consumer that works
-`--work` seconds per batch (the prefetcher hides the producer: waits near 0).
-This used to be a timing assertion in tests/carplan_jax/test_data.py.
+`--mode stream` (default): the streaming input (`carplan_jax.stream`) on the real
+WOMD records of ../shared/data/womd tiled to a large glob written by the
+benchmark itself (`--shards` files of `--per-shard` records, tf.Example and
+Scenario alternating):
 
-  python bench/bench_input.py --batches 10 --delay 0.05 --work 0.1
+* records/s framed + decoded (one process, per format);
+* samples/s with features (`--config`'s feature config) per worker count, each
+  in a fresh child process, after a warm-up (spawn and compile excluded);
+* peak resident memory of the parent and of the largest worker for the first
+  10 shards and for all of them, with the same number of batches;
+* the feature cache (`--cache-shards` files): build time, bytes per sample and
+  samples/s streamed from it.
+
+`--mode prefetcher`: `data.Prefetcher` waiting and producer time with a producer
+that sleeps `--delay` s per batch and a consumer that works `--work` s.
+
+  python bench/bench_input.py --shards 200 --workers 1 2
+  python bench/bench_input.py --mode prefetcher --batches 10 --delay 0.05 --work 0.1
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import multiprocessing
+import os
 import pathlib
+import resource
+import subprocess
 import sys
+import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -21,8 +39,14 @@ sys.path.insert(0, str(ROOT))
 
 from carplan_jax import data  # noqa: E402
 
+WOMD = ROOT.parent / "shared" / "data" / "womd"
+REAL = {
+    "example": WOMD / "motion_data_one_example.tfrecord",
+    "scenario": WOMD / "motion_data_one_scenario.tfrecord",
+}
 
-def run(batches: int, delay: float, work: float, size: int) -> dict:
+
+def prefetcher(batches: int, delay: float, work: float, size: int) -> dict:
     def slow():
         for i in range(batches):
             time.sleep(delay)
@@ -42,17 +66,213 @@ def run(batches: int, delay: float, work: float, size: int) -> dict:
     }
 
 
+def write_glob(directory: pathlib.Path, shards: int, per_shard: int) -> str:
+    from waymax_lite import io  # noqa: PLC0415
+
+    directory.mkdir(parents=True, exist_ok=True)
+    records = [next(io.read_tfrecord(REAL[k])) for k in ("example", "scenario")]
+    for k in range(shards):
+        path = directory / f"train.tfrecord-{k:05d}-of-{shards:05d}"
+        if not path.exists():
+            io.write_tfrecord(path, [records[(k + i) % 2] for i in range(per_shard)])
+    return str(directory / "train.tfrecord-*")
+
+
+def decode_rate(repeats: int) -> dict:
+    """Records/s framed (read + CRC) and decoded to a `SimulatorState`, per format."""
+    from waymax_lite import io  # noqa: PLC0415
+
+    out = {}
+    for name, path in REAL.items():
+        io.load_womd_bytes(next(io.read_tfrecord(path)))  # warm
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            raw = io.read_record_at(path, 0, 0)
+        framed = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            io.load_womd_bytes(raw)
+        decoded = time.perf_counter() - t0
+        out[name] = {
+            "record_mb": len(raw) / 2**20,
+            "framed_records_per_s": repeats / framed,
+            "decoded_records_per_s": repeats / decoded,
+        }
+    return out
+
+
+def child(args) -> dict:
+    """One stream configuration in this (fresh) process; peak memory included."""
+    from carplan_jax import config as _config  # noqa: PLC0415
+    from carplan_jax import stream  # noqa: PLC0415
+
+    workers = args.workers[0]
+    fc = _config.load_config(args.config).features
+    paths = tuple(data.expand_paths(args.glob))[: args.use_shards]
+    spec = stream.StreamSpec(paths, "womd", buffer=args.buffer)
+    t0 = time.perf_counter()
+    it = stream.stream_batches(
+        spec, fc, args.batch, 0, num_workers=workers, cache_dir=None
+    )
+    for _ in range(workers * 2):  # spawn + compile in every worker
+        next(it)
+    warm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in itertools.islice(it, args.batches):
+        pass
+    dt = time.perf_counter() - t0
+    workers_hwm = [_peak_rss_mb(p.pid) for p in multiprocessing.active_children()]
+    it.close()
+    samples = args.batches * args.batch
+    kb = 1024  # ru_maxrss is in KiB on Linux
+    return {
+        "shards": len(paths),
+        "workers": workers,
+        "batch": args.batch,
+        "samples_per_s": samples / dt,
+        "samples_per_s_per_worker": samples / dt / workers,
+        "warmup_s": warm,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / kb,
+        "peak_rss_largest_worker_mb": max(workers_hwm, default=0.0),
+    }
+
+
+def _peak_rss_mb(pid: int) -> float:
+    """VmHWM (peak resident set) of a live process, in MiB."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def cached_rate(glob: str, a) -> dict:
+    """The feature cache: build time, bytes per sample, samples/s read from it."""
+    from carplan_jax import config as _config  # noqa: PLC0415
+    from carplan_jax import stream  # noqa: PLC0415
+
+    fc = _config.load_config(a.config).features
+    spec = stream.StreamSpec(tuple(data.expand_paths(glob)), "womd", buffer=a.buffer)
+    with tempfile.TemporaryDirectory() as cache:
+        t0 = time.perf_counter()
+        store = stream.feature_cache(
+            spec, fc, cache_dir=cache, num_workers=max(a.workers)
+        )
+        build = time.perf_counter() - t0
+        size = sum(f.stat().st_size for f in pathlib.Path(store.root).rglob("*.npy"))
+        it = stream.stream_batches(spec, fc, a.batch, 0, store=store, cache_dir=cache)
+        next(it)
+        n = max(len(store) // a.batch, 1) * 2  # two epochs
+        t0 = time.perf_counter()
+        for _ in itertools.islice(it, n):
+            pass
+        dt = time.perf_counter() - t0
+    return {
+        "records": len(store),
+        "build_s": build,
+        "build_workers": max(a.workers),
+        "bytes_per_sample": size / len(store),
+        "samples_per_s_from_cache": n * a.batch / dt,
+    }
+
+
+def run_child(a, workers: int, use_shards: int, glob: str) -> dict:
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child",
+        "--glob",
+        glob,
+        "--use-shards",
+        str(use_shards),
+        "--workers",
+        str(workers),
+        "--batch",
+        str(a.batch),
+        "--batches",
+        str(a.batches),
+        "--buffer",
+        str(a.buffer),
+        "--config",
+        a.config,
+    ]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
+    if out.returncode:
+        raise RuntimeError(f"child failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--mode", choices=["stream", "prefetcher"], default="stream")
+    p.add_argument("--shards", type=int, default=200)
+    p.add_argument("--per-shard", type=int, default=2)
+    p.add_argument("--dir", default=None, help="where the glob is written (temp)")
+    p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--batch", type=int, default=8)
     p.add_argument("--batches", type=int, default=10)
+    p.add_argument("--buffer", type=int, default=1024)
+    p.add_argument("--config", default="cpu")
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--cache-shards", type=int, default=20, help="feature-cache glob")
+    p.add_argument(
+        "--train-samples-per-s",
+        type=float,
+        default=29.07,
+        help=(
+            "the `cpu` config's training rate to compare with (29.07: the shipped "
+            "checkpoint's run on the 2-core CPU machine)"
+        ),
+    )
+    # prefetcher mode
     p.add_argument("--delay", type=float, default=0.05)
     p.add_argument("--work", type=float, default=0.1)
     p.add_argument("--size", type=int, default=2)
+    # child
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--glob", default="", help=argparse.SUPPRESS)
+    p.add_argument("--use-shards", type=int, default=0, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
-    out = {
-        "fast_consumer": run(a.batches, a.delay, 0.0, a.size),
-        "slow_consumer": run(a.batches, a.delay, a.work, a.size),
-    }
+    if a.child:
+        print(json.dumps(child(a)))
+        return 0
+    if a.mode == "prefetcher":
+        out = {
+            "fast_consumer": prefetcher(a.batches, a.delay, 0.0, a.size),
+            "slow_consumer": prefetcher(a.batches, a.delay, a.work, a.size),
+        }
+        print(json.dumps(out, indent=2))
+        return 0
+    if not all(path.exists() for path in REAL.values()):
+        print(f"the real WOMD files are needed: {WOMD}", file=sys.stderr)
+        return 1
+    import jax  # noqa: PLC0415
+
+    with tempfile.TemporaryDirectory() as tmp:
+        directory = pathlib.Path(a.dir or tmp)
+        directory.mkdir(parents=True, exist_ok=True)
+        glob = write_glob(directory, a.shards, a.per_shard)
+        runs = [run_child(a, w, a.shards, glob) for w in a.workers]
+        cache_glob = write_glob(directory / "cache_src", a.cache_shards, a.per_shard)
+        small = run_child(a, 1, min(10, a.shards), glob)
+        large = next(r for r in runs if r["workers"] == 1) if 1 in a.workers else None
+        out = {
+            "machine": f"{os.cpu_count()} CPUs, jax {jax.__version__}",
+            "glob": f"{a.shards} TFRecord files x {a.per_shard} real WOMD records",
+            "feature_config": a.config,
+            "decode": decode_rate(a.repeats),
+            "stream": runs,
+            "memory_10_vs_all_shards_mb": {
+                "10": small["peak_rss_mb"],
+                str(a.shards): large["peak_rss_mb"] if large else None,
+            },
+            "feature_cache": cached_rate(cache_glob, a),
+            "per_worker_vs_training_rate": {
+                str(r["workers"]): r["samples_per_s_per_worker"] / a.train_samples_per_s
+                for r in runs
+            },
+        }
     print(json.dumps(out, indent=2))
     return 0
 

@@ -25,10 +25,44 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "carplan_cpu"
 
 
-def _scenarios(data: str, num: int | None) -> list[datatypes.SimulatorState]:
-    from waymax_lite import cli as wl_cli
+class Scenes:
+    """The evaluation scenes: a synthetic split held in memory, WOMD re-streamed.
 
-    return list(wl_cli.iter_scenarios(data, num))
+    Called with `keep` it is a `runner.evaluate_policy` source of `(index,
+    state)` pairs (WOMD records `keep` rejects are never decoded); `pick`
+    fetches a few scenes by index (failure breakdown, GIFs).
+    """
+
+    def __init__(self, data: str, num: int | None):
+        from waymax_lite import cli as wl_cli
+
+        self.data, self.num = data, num
+        self.cached = None
+        if data.startswith(wl_cli.SYNTHETIC_PREFIX):
+            self.cached = list(wl_cli.iter_scenarios(data, num))
+        self.total = None if self.cached is None else len(self.cached)
+
+    def __call__(self, keep):
+        from waymax_lite import cli as wl_cli
+
+        if self.cached is not None:
+            return ((i, s) for i, s in enumerate(self.cached) if keep(i))
+        return wl_cli.iter_scenarios(self.data, self.num, indexed=True, keep=keep)
+
+    def pick(self, indices) -> dict[int, datatypes.SimulatorState]:
+        wanted = {int(i) for i in indices}
+        return dict(self(lambda i: i in wanted)) if wanted else {}
+
+
+class _Picked(dict):
+    """`{index: state}` of some scenes, sized like the whole evaluation."""
+
+    def __init__(self, states: dict, size: int):
+        super().__init__(states)
+        self.size = size
+
+    def __len__(self) -> int:
+        return self.size
 
 
 def _modes(agents: str) -> list[str]:
@@ -118,13 +152,35 @@ def _post_process_modes(flag: str) -> list:
 
 def run_eval(args: argparse.Namespace) -> int:
     from carplan_jax import evaluate
+    from waymax_lite import cli as wl_cli
+    from waymax_lite import distributed
 
+    distributed.maybe_initialize_distributed()
     params, config = evaluate.load_checkpoint(args.checkpoint)
-    scenarios = _scenarios(args.data, args.num)
-    if not scenarios:
+    scenes = Scenes(args.data, args.num)
+    if scenes.cached is not None and not scenes.cached:
         print(f"error: no scenarios in {args.data}", file=sys.stderr)
         return 1
     out_dir = pathlib.Path(args.out or pathlib.Path(args.checkpoint) / "eval")
+    logs = (
+        pathlib.Path(args.episodes_dir) if args.episodes_dir else out_dir / "episodes"
+    )
+    same = {
+        "data": args.data,
+        "num": args.num,
+        "checkpoint": str(pathlib.Path(args.checkpoint).resolve()),
+        "params": _params_digest(params),
+        "replan_every": args.replan_every,
+        "batch_size": args.batch_size,
+    }
+
+    def run_options(run: str) -> dict:
+        return {
+            "episodes_path": wl_cli.episode_log(logs, run, args.resume),
+            "identity": {**same, "run": run},
+        }
+
+    primary = jax.process_index() == 0
     baselines = [b for b in args.baselines.split(",") if b]
     records, breakdowns = [], []
     carplan_result = None
@@ -132,34 +188,40 @@ def run_eval(args: argparse.Namespace) -> int:
         for name in baselines:
             res = evaluate.evaluate_baseline(
                 name,
-                scenarios,
+                scenes,
                 config=config,
                 agents=mode,
                 batch_size=args.batch_size,
                 progress=not args.quiet,
-                total=len(scenarios),
+                total=scenes.total,
+                **run_options(f"{name}-{mode}"),
             )
             records.append(results.run_record(name, mode, res))
         for pp in _post_process_modes(args.post_process):
             name = "CarPLAN" if pp is None else "CarPLAN + post-processing"
+            run = f"carplan{'' if pp is None else '_pp'}-{mode}"
             res = evaluate.evaluate_carplan(
                 params,
                 config,
-                scenarios,
+                scenes,
                 agents=mode,
                 replan_every=args.replan_every,
                 batch_size=args.batch_size,
                 progress=not args.quiet,
-                total=len(scenarios),
+                total=scenes.total,
                 description=f"{name}/{mode}",
                 post_process=pp,
+                **run_options(run),
             )
             extra = {}
-            if not args.no_breakdown:
+            if not args.no_breakdown and primary:
+                ep = res.episodes
+                failed = np.flatnonzero((ep["OR"] > 0) | (ep["CR"] > 0))
+                picked = _Picked(scenes.pick(failed), len(res.scenario_ids))
                 fails = evaluate.failure_breakdown(
                     params,
                     config,
-                    scenarios,
+                    picked,
                     res,
                     agents=mode,
                     replan_every=args.replan_every,
@@ -168,11 +230,15 @@ def run_eval(args: argparse.Namespace) -> int:
                 )
                 extra["failures"] = fails
                 breakdowns.append(
-                    evaluate.failure_table(fails, len(scenarios), _label(name, mode))
+                    evaluate.failure_table(
+                        fails, len(res.scenario_ids), _label(name, mode)
+                    )
                 )
             records.append(results.run_record(name, mode, res, extra=extra))
             if pp is None or carplan_result is None:
                 carplan_result = res
+    if not primary:  # every process holds the full results; one writes them
+        return 0
     payload = results.results_payload(
         records,
         command="carplan eval",
@@ -192,15 +258,17 @@ def run_eval(args: argparse.Namespace) -> int:
     )
     gifs = []
     if args.gifs > 0:
-        for i, why in _pick_gif_scenes(
+        picks = _pick_gif_scenes(
             carplan_result.episodes, args.gifs, max(1, args.gifs // 2)
-        ):
+        )
+        states = scenes.pick([i for i, _ in picks])
+        for i, why in picks:
             sid = carplan_result.scenario_ids[i]
             path = out_dir / f"{why}_{sid}.gif"
             render_episode_gif(
                 params,
                 config,
-                scenarios[i],
+                states[i],
                 path,
                 agents=_modes(args.agents)[-1],
                 replan_every=args.replan_every,
@@ -209,6 +277,16 @@ def run_eval(args: argparse.Namespace) -> int:
             gifs.append(str(path))
     print(f"wrote {json_path}, {md_path}" + (f" and {len(gifs)} GIFs" if gifs else ""))
     return 0
+
+
+def _params_digest(params) -> str:
+    """A short hash of the params' bytes (an episode log belongs to one model)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(params):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()[:16]
 
 
 def run_demo(args: argparse.Namespace) -> int:
@@ -244,6 +322,8 @@ def run_demo(args: argparse.Namespace) -> int:
         post_process=args.post_process,
         batch_size=args.batch_size,
         out=str(out / "eval"),
+        episodes_dir=None,
+        resume=False,
         gifs=1,
         quiet=args.quiet,
     )
@@ -285,6 +365,17 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--batch-size", type=int, default=16)
     ev.add_argument("--gifs", type=int, default=4, help="worst scenes rendered as GIFs")
     ev.add_argument("--out", default=None)
+    ev.add_argument(
+        "--episodes-dir",
+        default=None,
+        help="per-scenario JSON lines of every run, written as it goes "
+        "(default: <out>/episodes)",
+    )
+    ev.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the scenarios already in the episode logs (same runs only)",
+    )
     ev.add_argument("--quiet", action="store_true")
     demo = sub.add_parser("demo", help="train briefly, evaluate, write a GIF")
     demo.add_argument("--out", default="runs/demo")

@@ -382,6 +382,12 @@ class TrainConfig:
         it whole into memory and caching it as one sample table. Use it for
         anything larger than a few thousand scenarios.
       shuffle_buffer: records in the stream's shuffle buffer.
+      feature_cache: with `stream`: build every file's samples once into an
+        on-disk store under `cache_dir` (keyed by the files, the feature and
+        dataset configs and the decoder / feature code) and stream ready
+        samples from it; later runs and epochs skip decoding. Several
+        processes on a shared filesystem build the missing shards each
+        (atomic writes: correct, but duplicated work; build it once first).
       export_policy: write the policy-only params to `workdir/policy` at the end.
       train_samples: 'synthetic' source: distinct training samples written once
         to an on-disk sample store (`data.write_sample_store`) and reused by
@@ -418,6 +424,7 @@ class TrainConfig:
     num_workers: int = 1
     stream: bool = False
     shuffle_buffer: int = 1024
+    feature_cache: bool = False
     export_policy: bool = True
     train_samples: int = 0
     windows_per_scene: int = 8
@@ -466,6 +473,8 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.data_source={self.data_source!r} not in {DATA_SOURCES}"
             )
+        if self.feature_cache and not self.stream:
+            raise ValueError("TrainConfig.feature_cache needs stream=true")
         if self.stream and self.data_source == "synthetic":
             raise ValueError(
                 "TrainConfig.stream needs data_source 'shards' or 'womd' (synthetic "

@@ -32,6 +32,7 @@ the producer and the consumer spent, so the input share of step time is measured
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import glob as _glob
 import queue
@@ -542,12 +543,17 @@ class SampleStore:
       limit: the number of samples exposed (the first `limit` of the shards).
     """
 
+    OPEN_SHARDS = 64
+
     def __init__(self, root: str, counts: Sequence[int], limit: int):
         self.root = root
         self.counts = [int(c) for c in counts]
         self.limit = int(min(limit, sum(self.counts)))
         self._ends = np.cumsum(self.counts)
-        self._maps: dict[int, dict[str, np.ndarray]] = {}
+        # Memory maps hold a file descriptor each: keep the recent shards only.
+        self._maps: collections.OrderedDict[int, dict[str, np.ndarray]] = (
+            collections.OrderedDict()
+        )
 
     def __len__(self) -> int:
         return self.limit
@@ -555,13 +561,17 @@ class SampleStore:
     def _shard(self, k: int) -> dict[str, np.ndarray]:
         import os  # noqa: PLC0415
 
-        if k not in self._maps:
-            d = _shard_dir(self.root, k)
-            names = sorted(f for f in os.listdir(d) if f.endswith(".npy"))
-            self._maps[k] = {
-                n[: -len(".npy")]: np.load(os.path.join(d, n), mmap_mode="r")
-                for n in names
-            }
+        if k in self._maps:
+            self._maps.move_to_end(k)
+            return self._maps[k]
+        d = _shard_dir(self.root, k)
+        names = sorted(f for f in os.listdir(d) if f.endswith(".npy"))
+        self._maps[k] = {
+            n[: -len(".npy")]: np.load(os.path.join(d, n), mmap_mode="r")
+            for n in names
+        }
+        while len(self._maps) > self.OPEN_SHARDS:
+            self._maps.popitem(last=False)
         return self._maps[k]
 
     def take(self, indices: np.ndarray) -> Any:
@@ -603,10 +613,6 @@ _WORKER_BUILDERS: dict[Any, SampleBuilder] = {}
 
 def _write_shard(job: tuple) -> tuple[int, int]:
     """Worker: generates shard k's episodes, builds their samples, writes them."""
-    import json  # noqa: PLC0415
-    import os  # noqa: PLC0415
-    import shutil  # noqa: PLC0415
-
     from waymax_lite import synthetic  # noqa: PLC0415
 
     root, k, lo, hi, syn_cfg, feature_config, windows, stride = job
@@ -625,6 +631,17 @@ def _write_shard(job: tuple) -> tuple[int, int]:
     if not flats:
         raise DataError(f"shard {k}: the generator rejected every scene {lo}..{hi}")
     samples = builder([synthetic.state_from_flat(f) for f in flats])
+    save_shard(root, k, samples, {"scenes": [lo, hi]})
+    return k, len(flats)
+
+
+def save_shard(root: str, k: int, samples: Any, meta: dict | None = None) -> int:
+    """Writes shard `k` of a `SampleStore` at `root` atomically; returns its size."""
+    import json  # noqa: PLC0415
+    import os  # noqa: PLC0415
+    import shutil  # noqa: PLC0415
+
+    count = int(np.shape(jax.tree.leaves(samples)[0])[0])
     final = _shard_dir(root, k)
     tmp = f"{final}.tmp{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -632,10 +649,10 @@ def _write_shard(job: tuple) -> tuple[int, int]:
     for kp, leaf in jax.tree_util.tree_leaves_with_path(samples):
         np.save(os.path.join(tmp, jax.tree_util.keystr(kp) + ".npy"), np.asarray(leaf))
     with open(os.path.join(tmp, "meta.json"), "w") as f:
-        json.dump({"count": len(flats), "scenes": [lo, hi]}, f)
+        json.dump({"count": count, **(meta or {})}, f)
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
-    return k, len(flats)
+    return count
 
 
 def store_key(
@@ -999,6 +1016,17 @@ def make_run_data(
                 ),
             )
 
+    store = None
+    if stream_spec is not None and tc.feature_cache:
+        store = _stream.feature_cache(
+            stream_spec,
+            feature_config,
+            dataset_config=dataset_config,
+            cache_dir=cache_dir,
+            num_workers=workers,
+            progress=progress,
+        )
+
     def train_batches(start_step: int) -> Iterator[Any]:
         if stream_spec is not None:
             pi = jax.process_index() if process_index is None else process_index
@@ -1018,6 +1046,7 @@ def make_run_data(
                 process_index=pi,
                 process_count=pc,
                 cache_dir=cache_dir,
+                store=store,
             )
             return
         step = start_step

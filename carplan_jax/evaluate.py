@@ -239,9 +239,13 @@ def evaluate_carplan(
     record: bool = False,
     description: str = "carplan",
     post_process: postprocess.PostProcessConfig | None = None,
+    **run_options: Any,
 ) -> runner.EvalResult:
     """Closed-loop CarPLAN over scenarios (`jit(vmap(rollout))` per batch);
-    `post_process` turns on the hybrid rule-based candidate selection."""
+    `post_process` turns on the hybrid rule-based candidate selection.
+
+    `scenarios` and `run_options` (`episodes_path`, `identity`, the process
+    layout) are those of `runner.evaluate_policy`."""
     actor = carplan_actor(config, replan_every, post_process=post_process)
     cfg = rollout.RolloutConfig(agents=agents, record_actor_state=record)
     params = jax.tree.map(jnp.asarray, params)
@@ -257,53 +261,47 @@ def evaluate_carplan(
         scenario_params_fn=lambda s: scenario_inputs(
             s, config, road_edges=post_process is not None
         ),
+        **run_options,
     )
 
 
 def evaluate_baseline(
     name: str,
-    scenarios: Iterable[datatypes.SimulatorState],
+    scenarios: Any,
     *,
     config: _config.ExperimentConfig | None = None,
     agents: str = "idm",
     batch_size: int = 32,
     progress: bool = True,
     total: int | None = None,
+    **run_options: Any,
 ) -> runner.EvalResult:
-    """A baseline SDC policy in the same harness (see `BASELINES`)."""
+    """A baseline SDC policy in the same harness (see `BASELINES`).
+
+    `scenarios` and `run_options` (`episodes_path`, `identity`, the process
+    layout) are those of `runner.evaluate_policy`.
+    """
     cfg = rollout.RolloutConfig(agents=agents)
+    params_fn = None
     if name == "log_plan":
-        return runner.evaluate_policy(
-            scenarios,
-            log_plan_actor(),
-            cfg,
-            batch_size=batch_size,
-            progress=progress,
-            total=total,
-            description=f"{name}/{agents}",
-        )
-    if name == "idm_route":
-        config = config or _config.load_config("cpu")
-        return runner.evaluate_policy(
-            scenarios,
-            baselines.idm_route_actor(),
-            cfg,
-            batch_size=batch_size,
-            progress=progress,
-            total=total,
-            description=f"{name}/{agents}",
-            scenario_params_fn=reference_lines_only(config),
-        )
-    if name not in runner.BUILTIN_POLICIES:
+        actor = log_plan_actor()
+    elif name == "idm_route":
+        actor = baselines.idm_route_actor()
+        params_fn = reference_lines_only(config or _config.load_config("cpu"))
+    elif name in runner.BUILTIN_POLICIES:
+        actor = runner.builtin_sdc_actor(name)
+    else:
         raise ValueError(f"unknown baseline {name!r}; choose from {BASELINES}")
     return runner.evaluate_policy(
         scenarios,
-        runner.builtin_sdc_actor(name),
+        actor,
         cfg,
         batch_size=batch_size,
         progress=progress,
         total=total,
         description=f"{name}/{agents}",
+        scenario_params_fn=params_fn,
+        **run_options,
     )
 
 

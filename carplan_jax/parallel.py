@@ -7,13 +7,14 @@ Data parallelism only: the batch is split on its leading axis over the mesh axis
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import jax
 import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
+
+from waymax_lite.distributed import maybe_initialize_distributed
 
 __all__ = [
     "batch_sharding",
@@ -24,32 +25,6 @@ __all__ = [
     "replicated",
     "shard_batch",
 ]
-
-
-def maybe_initialize_distributed() -> bool:
-    """Calls `jax.distributed.initialize()` when multi-host env vars are set.
-
-    Recognised: `JAX_COORDINATOR_ADDRESS` (+ `JAX_NUM_PROCESSES`,
-    `JAX_PROCESS_ID`), or a cluster JAX auto-detects (SLURM with several tasks,
-    Open MPI). Returns True if initialised (here or before, by the caller).
-    """
-    if jax.distributed.is_initialized():
-        return True
-    env = os.environ
-    if env.get("JAX_COORDINATOR_ADDRESS"):
-        jax.distributed.initialize(
-            coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
-            num_processes=int(env["JAX_NUM_PROCESSES"]),
-            process_id=int(env["JAX_PROCESS_ID"]),
-        )
-        return True
-    if (
-        int(env.get("SLURM_NTASKS", "1")) > 1
-        or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1
-    ):
-        jax.distributed.initialize()
-        return True
-    return False
 
 
 def make_mesh(num_devices: int | None = None) -> jax.sharding.Mesh:

@@ -18,6 +18,11 @@ Reading, decoding and feature building run in `num_workers` spawned processes
 `ahead` jobs in flight. Memory is bounded by the buffer's references plus `ahead`
 batches, independent of the size of the glob; the only per-file state is a record
 count (cached on disk, keyed by path, size and mtime).
+
+`feature_cache` builds the samples of every file once into an on-disk
+`data.SampleStore` (one memory-mapped shard per input file, keyed by the files,
+the feature and dataset configs and the decoder / feature code); a stream given
+that store reads ready samples in the same order instead of decoding.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ import numpy as np
 __all__ = [
     "StreamSpec",
     "epoch_files",
+    "feature_cache",
     "epoch_refs",
     "file_sizes",
     "read_states",
@@ -309,6 +315,97 @@ def _worker_batch(refs: list[tuple[int, int]]) -> Any:
     return builder([reader.state(f, r) for f, r in refs])
 
 
+# Code whose change makes cached WOMD / shard samples stale.
+_DECODER_FILES = ("waymax_lite/io/*.py",)
+
+
+def _cache_job(job: tuple) -> tuple[int, int]:
+    """Worker: every record of file `k` -> samples -> shard `k` of the store."""
+    import jax  # noqa: PLC0415
+
+    from carplan_jax import data  # noqa: PLC0415
+
+    root, spec, k, count, feature_config, dataset_config = job
+    reader = _Reader(spec, dataset_config)
+    builder = data._WORKER_BUILDERS.get(feature_config)
+    if builder is None:  # one compilation per worker process
+        builder = data.SampleBuilder(feature_config, fixed_chunk=True)
+        data._WORKER_BUILDERS[feature_config] = builder
+    parts = []  # chunk by chunk: a few decoded scenarios in memory at a time
+    for lo in range(0, count, builder.chunk):
+        hi = min(lo + builder.chunk, count)
+        parts.append(builder([reader.state(k, r) for r in range(lo, hi)]))
+    samples = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+    data.save_shard(root, k, samples, {"file": spec.paths[k]})
+    return k, count
+
+
+def feature_cache(
+    spec: StreamSpec,
+    feature_config: Any,
+    *,
+    dataset_config: Any = None,
+    cache_dir: str | None = "",
+    num_workers: int = 1,
+    progress: bool = False,
+) -> Any:
+    """The samples of every record of `spec.paths` in an on-disk store, built once.
+
+    Shard `k` holds file `k`'s records in file order, so sample `(k, r)` is
+    `store.take([offset[k] + r])`. Missing shards are built by `num_workers`
+    processes, one file per job; an interrupted build resumes shard by shard.
+
+    Returns:
+      A `data.SampleStore` over all records (held-out ones included).
+    """
+    import glob as _glob  # noqa: PLC0415
+    import pathlib  # noqa: PLC0415
+
+    from carplan_jax import data  # noqa: PLC0415
+
+    sizes = file_sizes(spec, cache_dir)
+    h = hashlib.sha256()
+    root_dir = pathlib.Path(__file__).resolve().parents[1]
+    for pattern in _DECODER_FILES:
+        for path in sorted(_glob.glob(str(root_dir / pattern))):
+            h.update(pathlib.Path(path).read_bytes())
+    stamps = []
+    for p in spec.paths:
+        st = os.stat(p)
+        stamps.append((os.path.abspath(p), st.st_size, st.st_mtime_ns))
+    key = {
+        "kind": spec.kind,
+        "files": stamps,
+        "features": repr(feature_config),
+        "dataset": repr(dataset_config),
+        "code": data.code_fingerprint() + h.hexdigest()[:16],
+    }
+    digest = hashlib.sha256(json.dumps(key, default=str).encode()).hexdigest()[:16]
+    base = os.path.expanduser(cache_dir or "~/.cache/carplan_jax")
+    root = os.path.join(base, f"stream-samples-{digest}")
+    os.makedirs(root, exist_ok=True)
+    with open(os.path.join(root, "key.json"), "w") as f:
+        json.dump(key, f, default=str)
+    jobs = [
+        (root, spec, k, n, feature_config, dataset_config)
+        for k, n in enumerate(sizes)
+        if n and data._shard_count(root, k) != n
+    ]
+    if jobs:
+        from tqdm.auto import tqdm  # noqa: PLC0415
+
+        bar = tqdm(
+            total=sum(j[3] for j in jobs),
+            desc="feature cache",
+            unit="rec",
+            disable=not progress,
+        )
+        for _, n in data._run_jobs(_cache_job, jobs, num_workers):
+            bar.update(n)
+        bar.close()
+    return data.SampleStore(root, sizes, sum(sizes))
+
+
 def stream_batches(
     spec: StreamSpec,
     feature_config: Any,
@@ -321,6 +418,7 @@ def stream_batches(
     process_index: int = 0,
     process_count: int = 1,
     cache_dir: str | None = "",
+    store: Any = None,
 ) -> Iterator[Any]:
     """Endless batches of ready samples of this process, from step `start_step`.
 
@@ -335,6 +433,8 @@ def stream_batches(
       ahead: jobs (batches) in flight (default `2 * num_workers`).
       process_index, process_count: this process's share of the files.
       cache_dir: where record counts are cached ('' default, None = off).
+      store: a `feature_cache` of `spec`: ready samples are read from it (in
+        this process, no workers) in the same order.
 
     Yields:
       `types.Batch` of numpy arrays `[batch_size, ...]`.
@@ -347,6 +447,12 @@ def stream_batches(
     def jobs() -> Iterator[list[tuple[int, int]]]:
         while True:
             yield [next(refs) for _ in range(batch_size)]
+
+    if store is not None:
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        for job in jobs():
+            yield store.take(np.asarray([offsets[f] + r for f, r in job]))
+        return
 
     if num_workers <= 1:
         _worker_init(spec, feature_config, dataset_config, batch_size)

@@ -3,6 +3,7 @@
   waymax-lite eval --data synthetic-val --num 100 --policies log,stationary \
       --agents idm --out results.json
   waymax-lite eval --data synthetic-val --num 100 --compat waymax
+  waymax-lite eval --data "$WOMD/val.tfrecord-*" --out val.json --resume  # after a kill
   waymax-lite eval --data '/data/womd/validation_tfexample.tfrecord-*' --agents log
   waymax-lite render --data synthetic-val --index 3 --out scene.png
   waymax-lite render --data FILE --index 0 --rollout constant_velocity --out ep.gif
@@ -15,7 +16,8 @@ import itertools
 import pathlib
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import jax
 import numpy as np
@@ -26,9 +28,23 @@ SYNTHETIC_PREFIX = "synthetic"
 
 
 def iter_scenarios(
-    data: str, num: int | None, max_objects: int | None = None
-) -> Iterator[datatypes.SimulatorState]:
-    """Unbatched states from a synthetic split name or WOMD files (path or glob)."""
+    data: str,
+    num: int | None,
+    max_objects: int | None = None,
+    *,
+    indexed: bool = False,
+    keep: Callable[[int], bool] | None = None,
+) -> Iterator[Any]:
+    """Unbatched states from a synthetic split name or WOMD files (path or glob).
+
+    Args:
+      data: a synthetic split (`synthetic-val`, ...) or WOMD TFRecord path/glob.
+      num: at most this many scenarios (the first ones).
+      max_objects: WOMD object capacity.
+      indexed: yield `(index, state)` pairs.
+      keep: `index -> bool`; other scenarios are skipped before they are
+        generated or decoded (a process's share, a resume's leftovers).
+    """
     if data.startswith(SYNTHETIC_PREFIX):
         from waymax_lite import synthetic
 
@@ -39,7 +55,9 @@ def iter_scenarios(
         if count is None:
             raise ValueError(f"split {split!r} is unbounded: pass --num")
         for k in range(count):
-            yield synthetic.generate_scenario(split, k, cfg)[0]
+            if keep is None or keep(k):
+                state = synthetic.generate_scenario(split, k, cfg)[0]
+                yield (k, state) if indexed else state
         return
     from waymax_lite import config as _config
     from waymax_lite import io
@@ -47,7 +65,11 @@ def iter_scenarios(
     cfg = _config.DatasetConfig()
     if max_objects is not None:
         cfg = _config.DatasetConfig(max_num_objects=max_objects)
-    yield from itertools.islice(io.load_womd(data, cfg), num)
+    records = io.iter_records(data, check_crc=cfg.check_crc)
+    for k, (path, record, raw) in enumerate(itertools.islice(records, num)):
+        if keep is None or keep(k):
+            state = io.load_womd_bytes(raw, cfg, path=path, record=record)
+            yield (k, state) if indexed else state
 
 
 def _count(data: str, num: int | None) -> int | None:
@@ -60,8 +82,33 @@ def _count(data: str, num: int | None) -> int | None:
     return num
 
 
+def episode_dir(episodes_dir: str | None, out: str | None) -> pathlib.Path | None:
+    """Where per-scenario logs go: `--episodes-dir`, else next to `--out`."""
+    if episodes_dir:
+        return pathlib.Path(episodes_dir)
+    if out:
+        path = pathlib.Path(out)
+        return path.with_name(path.stem + ".episodes")
+    return None
+
+
+def episode_log(
+    directory: pathlib.Path | None, run: str, resume: bool
+) -> pathlib.Path | None:
+    """This process's JSON-lines log of one run; removed first unless `resume`."""
+    if directory is None:
+        return None
+    name = "".join(c if c.isalnum() or c in "-_." else "_" for c in run)
+    if jax.process_count() > 1:
+        name += f".p{jax.process_index()}of{jax.process_count()}"
+    path = directory / f"{name}.jsonl"
+    if not resume and path.exists():
+        path.unlink()
+    return path
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
-    from waymax_lite import nuplan, results, rollout, runner
+    from waymax_lite import distributed, nuplan, results, rollout, runner
 
     policies = [p.strip() for p in args.policies.split(",") if p.strip()]
     for p in policies:
@@ -69,25 +116,35 @@ def cmd_eval(args: argparse.Namespace) -> int:
             print(f"error: unknown policy {p!r}; choose from {runner.BUILTIN_POLICIES}")
             return 2
     modes = ["idm", "log"] if args.agents == "both" else [args.agents]
+    distributed.maybe_initialize_distributed()
     # Synthetic scenes are small: generate them once for every policy and mode.
-    # WOMD scenes are streamed from disk again for each run.
+    # WOMD scenes are streamed from disk again for each run (decoding only the
+    # ones this process evaluates).
     if args.data.startswith(SYNTHETIC_PREFIX):
         cached = list(iter_scenarios(args.data, args.num))
-        source = lambda: iter(cached)
+
+        def source(keep):
+            return ((i, s) for i, s in enumerate(cached) if keep(i))
     else:
-        source = lambda: iter_scenarios(args.data, args.num)
+
+        def source(keep):
+            return iter_scenarios(args.data, args.num, indexed=True, keep=keep)
+
+    logs = episode_dir(args.episodes_dir, args.out)
     records = []
     for mode in modes:
         cfg = rollout.RolloutConfig(agents=mode, compat=args.compat)
         for policy in policies:
             result = runner.evaluate_policy(
-                source(),
+                source,
                 runner.builtin_sdc_actor(policy),
                 cfg,
                 batch_size=args.batch_size,
                 progress=not args.quiet,
                 total=_count(args.data, args.num),
                 description=f"{policy}/{mode}",
+                episodes_path=episode_log(logs, f"{policy}-{mode}", args.resume),
+                identity={"data": args.data, "num": args.num, "policy": policy},
             )
             records.append(results.run_record(policy, mode, result))
     payload = results.results_payload(
@@ -99,6 +156,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         meta={"batch_size": args.batch_size},
     )
     cols = (nuplan.CLS_KEY,)
+    if jax.process_index() != 0:  # every process holds the full summary
+        return 0
     print(results.results_markdown(payload, extra_columns=cols))
     if args.out:
         json_path, md_path = results.write_results(
@@ -158,6 +217,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--batch-size", type=int, default=32)
     ev.add_argument("--out", default=None, help="results JSON path (+ .md table)")
+    ev.add_argument(
+        "--episodes-dir",
+        default=None,
+        help="per-scenario JSON lines, written as the run goes (default: next to "
+        "--out, <out>.episodes/)",
+    )
+    ev.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the scenarios already in the episode logs (same run only)",
+    )
     ev.add_argument("--quiet", action="store_true")
     ev.set_defaults(func=cmd_eval)
     rd = sub.add_parser("render", help="render a scenario (PNG) or a rollout (GIF)")

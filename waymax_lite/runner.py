@@ -5,6 +5,11 @@
 every call has the same shapes and nothing retraces), then scores each episode with
 the LatentDriver protocol (`evaluation.episode_results`) and aggregates
 (`evaluation.aggregate`).
+
+At scale: scenario `i` goes to process `i % process_count` (each rolls out on its
+own devices), finished scenarios are written to a JSON-lines `episodes.EpisodeLog`
+as the run goes (a rerun skips them), and the summary is aggregated from every
+process's per-episode rows, so it equals a single uninterrupted run's.
 """
 
 from __future__ import annotations
@@ -12,14 +17,23 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
-from collections.abc import Iterable, Iterator
+import os
+from collections.abc import Iterable, Iterator, Mapping
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from waymax_lite import agents, datatypes, dynamics, evaluation, nuplan, rollout
+from waymax_lite import (
+    agents,
+    datatypes,
+    dynamics,
+    evaluation,
+    nuplan,
+    rollout,
+)
+from waymax_lite import episodes as _episodes
 
 BUILTIN_POLICIES = ("log", "expert", "constant_velocity", "stationary")
 
@@ -90,13 +104,16 @@ def batch_sharding(batch_size: int) -> jax.sharding.NamedSharding | None:
     `NamedSharding` over a 1-D mesh and `jit(vmap(rollout))` runs data-parallel;
     scenarios are independent, so results equal the single-device ones.
     """
-    n = jax.device_count()
+    devices = jax.local_devices()  # several processes: each shards its own batch
+    n = len(devices)
     if n == 1:
         return None
     if batch_size % n:
         raise ValueError(f"batch_size {batch_size} is not a multiple of {n} devices")
     # Auto axes: XLA propagates the sharding through the vmapped rollout.
-    mesh = jax.make_mesh((n,), ("scenarios",), axis_types=(jax.sharding.AxisType.Auto,))
+    mesh = jax.sharding.Mesh(
+        np.asarray(devices), ("scenarios",), axis_types=(jax.sharding.AxisType.Auto,)
+    )
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("scenarios"))
 
 
@@ -115,8 +132,24 @@ def _nuplan_scorer(num_steps: int):
     )
 
 
+def _indexed_batches(
+    items: Iterable[tuple[int, datatypes.SimulatorState]], batch_size: int
+) -> Iterator[tuple[datatypes.SimulatorState, list[int]]]:
+    """`(batch, indices of its real scenarios)`; the last batch is padded."""
+    iterator = iter(items)
+    while True:
+        chunk = list(itertools.islice(iterator, batch_size))
+        if not chunk:
+            return
+        indices = [i for i, _ in chunk]
+        states = [s for _, s in chunk]
+        states += [states[-1]] * (batch_size - len(states))
+        host = [jax.tree.map(np.asarray, s) for s in states]
+        yield jax.tree.map(lambda *xs: np.stack(xs), *host), indices
+
+
 def evaluate_policy(
-    scenarios: Iterable[datatypes.SimulatorState],
+    scenarios: Iterable[Any],
     sdc_actor: agents.Actor,
     config: rollout.RolloutConfig = rollout.RolloutConfig(),
     params: Any = None,
@@ -127,11 +160,19 @@ def evaluate_policy(
     description: str = "eval",
     scenario_params_fn: Any = None,
     nuplan_score: bool = True,
+    episodes_path: str | os.PathLike | None = None,
+    identity: Mapping[str, Any] | None = None,
+    process_index: int | None = None,
+    process_count: int | None = None,
 ) -> EvalResult:
     """Rolls out `sdc_actor` on every scenario and scores the episodes.
 
     Args:
-      scenarios: unbatched states of equal capacities.
+      scenarios: unbatched states of equal capacities, or `(index, state)`
+        pairs, or a source `keep -> iterable of (index, state)` that skips the
+        indices `keep` rejects before decoding them (other processes' and
+        finished scenarios), e.g. `partial(cli.iter_scenarios, data, num,
+        indexed=True)` called with `keep=`.
       sdc_actor: the SDC policy.
       config: rollout settings (agent mode, steps).
       params: the actor's params (shared by all scenarios).
@@ -146,29 +187,63 @@ def evaluate_policy(
       nuplan_score: also score every episode with nuPlan's CLS
         (`nuplan.episode_scores`): per-episode terms in `episodes`, their means
         (x100) in `summary` (`CLS`, and `cls_terms`).
+      episodes_path: a JSON-lines `episodes.EpisodeLog` of this process's
+        finished scenarios, written as the run goes; scenarios already in it
+        are not rolled out again (resume).
+      identity: what makes the run (checkpoint, data, ...), stored in the log's
+        header together with `description`, the protocol, `seed` and the
+        process layout; a log of another run is refused.
+      process_index, process_count: this process's share, scenario `i` to
+        process `i % process_count` (default: jax's); the summary covers the
+        scenarios of every process (gathered with a collective).
 
     Returns:
-      An `EvalResult`.
+      An `EvalResult` over all scenarios (of every process), sorted by index;
+      `seconds` and `scenario_steps` count this process's rollouts of this call.
     """
     import time
 
     from tqdm.auto import tqdm
 
+    pi = jax.process_index() if process_index is None else process_index
+    pc = jax.process_count() if process_count is None else process_count
+    log = None
+    if episodes_path is not None:
+        ident = {
+            "description": description,
+            "protocol": config.protocol(),
+            "seed": seed,
+            "nuplan_score": nuplan_score,
+            "processes": [pi, pc],
+            **dict(identity or {}),
+        }
+        log = _episodes.EpisodeLog(episodes_path, evaluation.to_json(ident))
+    done = log.done if log is not None else frozenset()
+
+    def mine(i: int) -> bool:
+        return i % pc == pi and i not in done
+
+    def own() -> Iterator[tuple[int, datatypes.SimulatorState]]:
+        items = scenarios(keep=mine) if callable(scenarios) else scenarios
+        for k, item in enumerate(items):
+            i, state = item if isinstance(item, tuple) else (k, item)
+            if mine(i):
+                yield int(i), state
+
     in_axes = None if scenario_params_fn is None else (None, 0)
     fn = rollout.make_batched_rollout(sdc_actor, config, params_in_axes=in_axes)
     score_fn = _nuplan_scorer(config.num_steps) if nuplan_score else None
-    scores: list[dict[str, np.ndarray]] = []
     sharding = batch_sharding(batch_size)
     base = jax.random.key(seed)
-    per_step: dict[str, list[np.ndarray]] = {}
-    intentions, ids = [], []
-    bar = tqdm(total=total, desc=description, unit="scn", disable=not progress)
+    rows: list[dict[str, Any]] = []
+    left = None if total is None else max(total - len(done), 0)
+    bar = tqdm(total=left, desc=description, unit="scn", disable=not progress)
     start = time.perf_counter()
-    offset = 0
-    for batch, num_real in batches(scenarios, batch_size):
-        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(
-            jnp.arange(offset, offset + batch_size)
-        )
+    computed = 0
+    for batch, indices in _indexed_batches(own(), batch_size):
+        num_real = len(indices)
+        padded = np.asarray(indices + [indices[-1]] * (batch_size - num_real))
+        keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(padded))
         call_params = params
         if scenario_params_fn is not None:
             per = [
@@ -185,33 +260,32 @@ def evaluate_policy(
                 call_params = (params, jax.device_put(call_params[1], sharding))
         out = fn(call_params, batch, keys)
         m = jax.tree.map(lambda x, n=num_real: np.asarray(x)[:n], out.metrics)
-        for name in ("overlap", "offroad", "progress", "valid", "route_progress"):
-            per_step.setdefault(name, []).append(getattr(m, name))
+        ep = evaluation.episode_results(m.overlap, m.offroad, m.progress, m.valid)
+        ep = {k: np.asarray(v) for k, v in ep.items()}
+        ones = [jax.tree.map(lambda x, i=i: x[i], batch) for i in range(num_real)]
+        ep["intention"] = np.asarray([_intention(o) for o in ones], np.int32)
+        ep["route_progress"] = np.asarray(m.route_progress)[:, -1]
         if score_fn is not None:
             sc = jax.device_get(score_fn(out.final_state))
-            scores.append({k: np.asarray(v)[:num_real] for k, v in sc.items()})
-        for i in range(num_real):
-            one = jax.tree.map(lambda x, i=i: x[i], batch)
-            intentions.append(_intention(one))
-            ids.append(datatypes.decode_scenario_id(one.scenario_id))
-        offset += num_real
+            ep.update({k: np.asarray(v)[:num_real] for k, v in sc.items()})
+        ids = [datatypes.decode_scenario_id(o.scenario_id) for o in ones]
+        new = _episodes.rows_from_batch(ep, indices, ids)
+        if log is not None:
+            log.append(new)
+        rows.extend(new)
+        computed += num_real
         bar.update(num_real)
     bar.close()
     seconds = time.perf_counter() - start
-    if offset == 0:
+    if log is not None:
+        rows = list(log.rows.values())
+    if pc > 1:
+        rows = _episodes.gather_rows(rows)
+    if not rows:
         raise ValueError("evaluate_policy got no scenarios")
-    steps = {k: np.concatenate(v, 0) for k, v in per_step.items()}
-    episodes = evaluation.episode_results(
-        steps["overlap"], steps["offroad"], steps["progress"], steps["valid"]
-    )
-    episodes = {k: np.asarray(v) for k, v in episodes.items()}
-    intention = np.asarray(intentions, np.int32)
-    episodes["intention"] = intention
-    episodes["route_progress"] = steps["route_progress"][:, -1]
-    summary = evaluation.aggregate(episodes, intention)
-    if scores:
-        for k in scores[0]:
-            episodes[k] = np.concatenate([sc[k] for sc in scores])
+    episodes, ids, _ = _episodes.episodes_from_rows(rows)
+    summary = evaluation.aggregate(episodes, episodes["intention"])
+    if score_fn is not None:
         cls = nuplan.aggregate(episodes)
         summary[nuplan.CLS_KEY] = cls.pop(nuplan.CLS_KEY)
         summary["cls_terms"] = cls
@@ -220,6 +294,6 @@ def evaluate_policy(
         summary=summary,
         scenario_ids=ids,
         seconds=seconds,
-        scenario_steps=offset * config.num_steps,
+        scenario_steps=computed * config.num_steps,
         protocol=config.protocol(),
     )

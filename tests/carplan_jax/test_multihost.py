@@ -1,6 +1,8 @@
 """Two real JAX processes on this machine (`jax.distributed` on localhost, CPU
 collectives over Gloo) train the `tiny` CarPLAN with the same global batch as one
-process: each reads its own half of every batch, and the losses agree."""
+process: each reads its own half of every batch, and the losses agree. Then they
+evaluate closed loop, each rolling out its own scenarios, and report the summary
+of one process."""
 
 from __future__ import annotations
 
@@ -38,15 +40,29 @@ _SETS = [
 
 
 def _child(workdir: str, cache: str, out: str) -> None:
+    import jax  # noqa: PLC0415
+
     from carplan_jax import config, data, train  # noqa: PLC0415
 
     cfg = config.load_config("tiny", [*_SETS, f"train.cache_dir={cache}"])
     summary = train.train(cfg, workdir, progress=False)
-    import jax  # noqa: PLC0415
 
     first = next(
         data.make_run_data(cfg.train, cfg.features, cache_dir=cache).train_batches(0)
     )
+    from waymax_lite import cli, evaluation, rollout, runner  # noqa: PLC0415
+
+    scenes = cli.iter_scenarios("synthetic-val", 3, indexed=True)
+    res = runner.evaluate_policy(
+        scenes,
+        runner.builtin_sdc_actor("expert"),
+        rollout.RolloutConfig(agents="idm"),
+        batch_size=2,
+        progress=False,
+        episodes_path=pathlib.Path(workdir) / f"episodes{jax.process_index()}.jsonl",
+    )
+    log = pathlib.Path(workdir) / f"episodes{jax.process_index()}.jsonl"
+    logged = log.read_text().splitlines()
     pathlib.Path(out).write_text(
         json.dumps(
             {
@@ -56,6 +72,9 @@ def _child(workdir: str, cache: str, out: str) -> None:
                 "step": summary["step"],
                 "local_batch": int(first.targets.av_future.shape[0]),
                 "first_target": np.asarray(first.targets.av_future[:, 5]).tolist(),
+                "eval_summary": evaluation.to_json(res.summary),
+                "eval_ids": res.scenario_ids,
+                "eval_logged": [json.loads(x)["index"] for x in logged[1:]],
             }
         )
     )
@@ -134,6 +153,13 @@ def test_two_processes_train_like_one(tmp_path):
     assert a[0] != a[-1]  # the model did learn something between steps
     # The run's outputs are written once, by process 0.
     assert (tmp_path / "two" / "policy").is_dir()
+    # Closed loop: scenario i on process i % 2, the summary over all of them
+    # equal to the one process's, bit for bit.
+    assert one["eval_logged"] == [0, 1, 2]
+    assert [t["eval_logged"] for t in two] == [[0, 2], [1]]
+    for t in two:
+        assert t["eval_ids"] == one["eval_ids"]
+        assert t["eval_summary"] == one["eval_summary"]
 
 
 if __name__ == "__main__":

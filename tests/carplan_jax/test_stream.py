@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import collections
+import dataclasses
 import itertools
+import os
+import pathlib
 
 import jax
 import numpy as np
@@ -224,6 +227,13 @@ def test_shard_stream_through_make_run_data_holds_out_and_splits_hosts(tmp_path)
     )
     assert ev.features.agent_pos[0].tobytes() not in seen  # scene 0 is held out
     assert sorted(seen.values()) == [2] * 5  # the other five, once per epoch
+    # Through the feature cache: the same samples in the same order.
+    tcc = dataclasses.replace(tc, feature_cache=True)
+    rdc = data.make_run_data(tcc, fc, process_index=0, process_count=1, **kw)
+    for a, b in zip(two_epochs, itertools.islice(rdc.train_batches(0), 5), strict=True):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+    assert list((tmp_path / "cache").glob("stream-samples-*/shard-00002/meta.json"))
     # Two hosts: one sample each per step, from disjoint files.
     halves = [
         data.make_run_data(tc, fc, process_index=p, process_count=2, **kw)
@@ -241,3 +251,29 @@ def test_stream_needs_a_file_source():
 
     with pytest.raises(ValueError, match="stream needs data_source"):
         train.TrainConfig(stream=True)
+
+
+def test_the_feature_cache_gives_the_streamed_samples_and_is_built_once(
+    tmp_path, monkeypatch, womd_example_path, womd_scenario_path
+):
+    fc = _config.load_config("tiny").features
+    pattern = _womd_glob(tmp_path, womd_example_path, womd_scenario_path, 3, 2)
+    spec = stream.StreamSpec(tuple(data.expand_paths(pattern)), "womd", buffer=3)
+    cache = str(tmp_path / "cache")
+    store = stream.feature_cache(spec, fc, cache_dir=cache)
+    assert len(store) == 6 and store.counts == [2, 2, 2]
+    direct = list(itertools.islice(stream.stream_batches(spec, fc, 2, 1), 4))
+    cached = stream.stream_batches(spec, fc, 2, 1, store=store, cache_dir=cache)
+    for a, b in zip(direct, itertools.islice(cached, 4), strict=True):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+    # A second run finds every shard: nothing is decoded again ...
+    monkeypatch.setattr(stream, "_cache_job", lambda job: pytest.fail("rebuilt"))
+    again = stream.feature_cache(spec, fc, cache_dir=cache)
+    assert again.root == store.root
+    # ... until a file changes (another key, another store).
+    victim = pathlib.Path(spec.paths[0])
+    victim.write_bytes(victim.read_bytes())
+    os.utime(victim, ns=(1, 1))
+    with pytest.raises(pytest.fail.Exception, match="rebuilt"):
+        stream.feature_cache(spec, fc, cache_dir=cache)
