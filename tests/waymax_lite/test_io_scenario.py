@@ -265,6 +265,18 @@ def _bad(tmp_path, raw, edit):
             "map_features[0].lane.type",
             "unknown type 9",
         ),
+        (
+            lambda sc: setattr(sc.map_features[7].road_edge.polyline[1], "x", np.nan),
+            "map_features[7].road_edge.polyline",
+            "NaN or inf in a valid slot: nan at point 1, coordinate 0",
+        ),
+        (
+            lambda sc: setattr(
+                sc.dynamic_map_states[5].lane_states[3].stop_point, "y", np.inf
+            ),
+            "dynamic_map_states[5].lane_states[3].stop_point",
+            "NaN or inf in a valid slot: inf at coordinate 1",
+        ),
     ],
 )
 def test_bad_scenarios_name_file_record_field(tmp_path, raw, edit, field, reason):

@@ -154,9 +154,14 @@ def _roadgraph(sc, cap, spacing, path, record) -> dt.RoadgraphPoints:
         field = where + (".position" if kind == "stop_sign" else ".polyline")
         if kind in _POLYGONS:
             field = where + ".polygon"
-        _common.check_finite(pts, True, path, record, field, ("point", "coordinate"))
         fid = _int32(feat.id, path, record, f"map_features[{i}].id")
-        entries.append((group, i, pts, kind in _POLYGONS, offset + sub, fid))
+        entries.append((group, i, pts, kind in _POLYGONS, offset + sub, fid, field))
+    # One finiteness test for the whole map (per feature only to name the bad one).
+    if entries and not np.isfinite(np.concatenate([e[2] for e in entries])).all():
+        for e in entries:
+            _common.check_finite(
+                e[2], True, path, record, e[6], ("point", "coordinate")
+            )
     entries.sort(key=lambda e: (e[0], e[1]))
     xyz, d, k = resample_polylines(
         [e[2] for e in entries], [e[3] for e in entries], spacing
@@ -208,6 +213,7 @@ def _traffic_lights(sc, n_t, t_out, cap, path, record) -> dt.TrafficLights:
             "dynamic_map_states",
         )
     slots: dict[int, int] = {}
+    stops: list[tuple[str, tuple[float, float, float]]] = []
     for t, dyn in enumerate(sc.dynamic_map_states):
         for j, ls in enumerate(dyn.lane_states):
             slot = slots.setdefault(ls.lane, len(slots))
@@ -219,16 +225,20 @@ def _traffic_lights(sc, n_t, t_out, cap, path, record) -> dt.TrafficLights:
             lane_ids[slot, t] = _int32(ls.lane, path, record, where + ".lane")
             state[slot, t] = ls.state
             p = ls.stop_point
+            xyz[:, slot, t] = (p.x, p.y, p.z)
+            valid[slot, t] = True
+            stops.append((where, (p.x, p.y, p.z)))
+    # One finiteness test (float64, as read); per point only to name the bad one.
+    if stops and not np.isfinite(np.array([xyz for _, xyz in stops])).all():
+        for where, point in stops:
             _common.check_finite(
-                np.array([p.x, p.y, p.z]),
+                np.array(point),
                 True,
                 path,
                 record,
                 where + ".stop_point",
                 ("coordinate",),
             )
-            xyz[:, slot, t] = (p.x, p.y, p.z)
-            valid[slot, t] = True
     if len(slots) > cap:
         _common.warn_truncation(
             "traffic-light lanes", len(slots) - cap, cap, path, record
