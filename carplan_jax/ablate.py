@@ -424,8 +424,8 @@ def run_ablation(
                 if report_only:
                     continue
                 summary = train.train(cfg, rdir, progress=progress)
-                _, step = train.export_selected_policy(rdir)
-                summary["selected_step"] = step
+                if "selected_step" not in summary:  # no closed-loop selection
+                    _, summary["selected_step"] = train.export_selected_policy(rdir)
                 summary["overrides"] = sets
                 _write_json(summary_file, summary)
             summary = json.loads(summary_file.read_text())

@@ -249,7 +249,8 @@ def train(
 
     Returns:
       `{'step', 'train': last averaged train metrics, 'val': last validation,
-      'input_share', 'samples_per_s', 'resumed_from'}`.
+      'input_share', 'samples_per_s', 'resumed_from'}`, and `selected_step`
+      (the checkpoint exported to `policy_best/`) when validating closed loop.
 
     Raises:
       TrainingError: config/checkpoint mismatch, unreadable data, NaN loss.
@@ -500,6 +501,7 @@ def _run(
         if bar is not None:
             bar.close()
     checkpointing.wait(manager)
+    selected_step = None
     # Every process takes part (orbax's writes synchronise the hosts; the
     # primary one writes the files).
     if tcfg.export_policy:
@@ -509,7 +511,7 @@ def _run(
             cfg_dict,
         )
         if closed_loop:
-            export_selected_policy(workdir)
+            _, selected_step = export_selected_policy(workdir)
     input_share = wait_total / step_total if step_total > 0 else 0.0
     summary = {
         "step": step,
@@ -525,6 +527,8 @@ def _run(
         / max(prefetcher.stats.batches, 1),
         "wall_s": time.perf_counter() - t_start,
     }
+    if selected_step is not None:
+        summary["selected_step"] = selected_step
     if log is not None:
         log.write(
             {
