@@ -227,8 +227,21 @@ def stream_refs(
             f"{spec.skip} held out"
         )
     args = (process_index, process_count)
+    empty = 0  # consecutive epochs without a record for this process
+
+    def length(epoch: int) -> int:
+        nonlocal empty
+        n = _epoch_length(sizes, first, spec, epoch, *args)
+        empty = empty + 1 if n == 0 else 0
+        if empty > (1000 if spec.shuffle else 1):
+            raise ValueError(
+                f"process {process_index} of {process_count} gets no records: its "
+                "files are empty or held out"
+            )
+        return n
+
     epoch, left = 0, int(start)
-    while left >= (n := _epoch_length(sizes, first, spec, epoch, *args)):
+    while left >= (n := length(epoch)):
         left -= n
         epoch += 1
     while True:
@@ -237,6 +250,7 @@ def stream_refs(
                 yield ref
         left = 0
         epoch += 1
+        length(epoch)
 
 
 class _Reader:

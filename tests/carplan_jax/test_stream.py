@@ -130,6 +130,10 @@ def test_stream_refs_refuses_impossible_layouts():
         next(stream.stream_refs([2, 2], _spec(2), 0, 0, 3))
     with pytest.raises(ValueError, match="no training records"):
         next(stream.stream_refs([2, 1], _spec(2, skip=3)))
+    unshuffled = _spec(2, shuffle=False)
+    with pytest.raises(ValueError, match="process 1 of 2 gets no records"):
+        next(stream.stream_refs([3, 0], unshuffled, 0, 1, 2))
+    assert len(list(itertools.islice(stream.stream_refs([3, 0], unshuffled), 7))) == 7
 
 
 # ----------------------------------------------------------------------------
