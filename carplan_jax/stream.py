@@ -91,6 +91,15 @@ def _count_records(path: str, kind: str, check_crc: bool) -> int:
     return len(io.record_offsets(path, check_crc=check_crc))
 
 
+def _stamps(paths: Sequence[str]) -> list[tuple[str, int, int]]:
+    """`(absolute path, size, mtime ns)` per file: what cache entries are keyed by."""
+    out = []
+    for p in paths:
+        st = os.stat(p)
+        out.append((os.path.abspath(p), st.st_size, st.st_mtime_ns))
+    return out
+
+
 def file_sizes(spec: StreamSpec, cache_dir: str | None = "") -> list[int]:
     """Records per file of `spec.paths` (a header scan; cached on disk).
 
@@ -98,10 +107,7 @@ def file_sizes(spec: StreamSpec, cache_dir: str | None = "") -> list[int]:
       cache_dir: '' = ~/.cache/carplan_jax, None = no cache. Entries are keyed by
         absolute path, size and mtime, so a rewritten file is counted again.
     """
-    stamps = []
-    for p in spec.paths:
-        st = os.stat(p)
-        stamps.append((os.path.abspath(p), st.st_size, st.st_mtime_ns))
+    stamps = _stamps(spec.paths)
     cache = None
     known: dict[str, int] = {}
     if cache_dir is not None:
@@ -383,10 +389,7 @@ def feature_cache(
     for pattern in _DECODER_FILES:
         for path in sorted(_glob.glob(str(root_dir / pattern))):
             h.update(pathlib.Path(path).read_bytes())
-    stamps = []
-    for p in spec.paths:
-        st = os.stat(p)
-        stamps.append((os.path.abspath(p), st.st_size, st.st_mtime_ns))
+    stamps = _stamps(spec.paths)
     key = {
         "kind": spec.kind,
         "files": stamps,

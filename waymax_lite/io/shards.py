@@ -142,20 +142,30 @@ def shard_size(path: str | os.PathLike) -> int:
       DataError: unreadable file or bad metadata (the message names the file).
     """
     path = os.fspath(path)
+    npz, meta = _open(path)
+    with npz:
+        try:
+            return int(meta["arrays"]["timestep"]["shape"][0])
+        except Exception as e:  # noqa: BLE001 - any failure means a bad record
+            raise DataError(f"bad shard metadata: {e}", path, None, _META) from None
+
+
+def _open(path: str) -> tuple[typing.Any, dict]:
+    """The open `.npz` (close it) and its parsed metadata, or a `DataError`."""
     try:
         npz = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise DataError("no such file", path, None, "path") from None
     except _READ_ERRORS as e:
         raise DataError(f"not a readable shard: {e}", path, None, "<zip>") from None
-    with npz:
-        try:
-            meta = json.loads(bytes(npz[_META]).decode())
-            if meta.get("format") != FORMAT:
-                raise ValueError(f"format {meta.get('format')!r}")
-            return int(meta["arrays"]["timestep"]["shape"][0])
-        except Exception as e:  # noqa: BLE001 - any failure means a bad record
-            raise DataError(f"bad shard metadata: {e}", path, None, _META) from None
+    try:
+        meta = json.loads(bytes(npz[_META]).decode())
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"format {meta.get('format')!r}")
+    except Exception as e:  # noqa: BLE001 - any failure means a bad record
+        npz.close()
+        raise DataError(f"bad shard metadata: {e}", path, None, _META) from None
+    return npz, meta
 
 
 def read_shard(
@@ -172,19 +182,8 @@ def read_shard(
         shape mismatch (the message names the file and the array).
     """
     path = os.fspath(path)
-    try:
-        npz = np.load(path, allow_pickle=False)
-    except FileNotFoundError:
-        raise DataError("no such file", path, None, "path") from None
-    except _READ_ERRORS as e:
-        raise DataError(f"not a readable shard: {e}", path, None, "<zip>") from None
+    npz, meta = _open(path)
     with npz:
-        try:
-            meta = json.loads(bytes(npz[_META]).decode())
-            if meta.get("format") != FORMAT:
-                raise ValueError(f"format {meta.get('format')!r}")
-        except Exception as e:  # noqa: BLE001 - any failure means a bad record
-            raise DataError(f"bad shard metadata: {e}", path, None, _META) from None
         if meta.get("version") != VERSION:
             raise DataError(
                 f"unsupported shard version {meta.get('version')}", path, None, _META

@@ -32,8 +32,8 @@ def masked_crc32c(data: bytes) -> int:
     return ((((crc >> 15) | (crc << 17)) & 0xFFFFFFFF) + _MASK_DELTA) & 0xFFFFFFFF
 
 
-def _read_record(f, size: int, path: str, index: int, check_crc: bool) -> bytes | None:
-    """Reads the record at `f`'s position (None at a clean end of file)."""
+def _read_length(f, path: str, index: int | None, check_crc: bool) -> int | None:
+    """Reads a record header at `f`'s position: its payload length (None at EOF)."""
     header = f.read(_HEADER.size)
     if not header:
         return None
@@ -49,6 +49,14 @@ def _read_record(f, size: int, path: str, index: int, check_crc: bool) -> bytes 
         raise DataError(
             "length checksum mismatch (corrupt file)", path, index, "length_crc"
         )
+    return length
+
+
+def _read_record(f, size: int, path: str, index: int, check_crc: bool) -> bytes | None:
+    """Reads the record at `f`'s position (None at a clean end of file)."""
+    length = _read_length(f, path, index, check_crc)
+    if length is None:
+        return None
     # Bounded by what is left of the file: with check_crc=False a corrupt
     # length must give a DataError, not a huge allocation.
     left = size - f.tell()
@@ -110,20 +118,8 @@ def record_offsets(path: PathLike, check_crc: bool = True) -> list[int]:
         pos = 0
         while pos < size:
             f.seek(pos)
-            header = f.read(_HEADER.size)
             index = len(offsets)
-            if len(header) < _HEADER.size:
-                raise DataError(
-                    f"truncated file: {len(header)} of {_HEADER.size} header bytes",
-                    path,
-                    index,
-                    "length",
-                )
-            length, length_crc = _HEADER.unpack(header)
-            if check_crc and masked_crc32c(header[:8]) != length_crc:
-                raise DataError(
-                    "length checksum mismatch (corrupt file)", path, index, "length_crc"
-                )
+            length = _read_length(f, path, index, check_crc)
             end = pos + _HEADER.size + length + _FOOTER.size
             if end > size:
                 raise DataError(
