@@ -81,21 +81,6 @@ class EvalResult:
     protocol: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
-def batches(
-    scenarios: Iterable[datatypes.SimulatorState], batch_size: int
-) -> Iterator[tuple[datatypes.SimulatorState, int]]:
-    """Groups unbatched states into `(batch, num_real)`; the last one is padded."""
-    iterator = iter(scenarios)
-    while True:
-        chunk = list(itertools.islice(iterator, batch_size))
-        if not chunk:
-            return
-        num_real = len(chunk)
-        chunk += [chunk[-1]] * (batch_size - num_real)
-        host = [jax.tree.map(np.asarray, s) for s in chunk]
-        yield jax.tree.map(lambda *xs: np.stack(xs), *host), num_real
-
-
 def batch_sharding(batch_size: int) -> jax.sharding.NamedSharding | None:
     """Shards the scenario axis over all devices, or None on one device.
 
