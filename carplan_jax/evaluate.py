@@ -112,7 +112,7 @@ def carplan_actor(
     """
     horizon = config.model.num_future
 
-    def plan_fn(params, state, rng):
+    def plan_fn(params, state, rng, previous=None):
         del rng
         policy_params, inputs = params
         feats = features.build_features(
@@ -156,6 +156,8 @@ def carplan_actor(
                 post_process,
                 controller_config,
                 proposals,
+                previous=None if previous is None else previous.plan,
+                previous_age=0 if previous is None else previous.age,
             )
             fallback = policy.to_global(out.ref_free, state)
             glob = jnp.where(out.has_reference, chosen_plan, fallback)
@@ -197,6 +199,7 @@ def carplan_actor(
         config=controller_config,
         name="carplan",
         extra_init=extra_init,
+        pass_previous=post_process is not None,
     )
 
 

@@ -19,9 +19,10 @@ kernels of nuPlan's closed-loop score (`waymax_lite.nuplan`):
 * TTC: 0 if a constant-velocity projection collides within `ttc_threshold_s`;
 * comfort: nuPlan's bounds on the simulated poses.
 
-The selected plan maximises `rule + learned_weight * softmax(logits)`, so rules
-decide between safe and unsafe candidates and the learned score between equally
-safe ones. Everything is jittable and vmappable; it runs inside the closed-loop
+The selected plan maximises `rule + learned_weight * softmax(logits) +
+consistency_weight * consistency`, so rules decide between safe and unsafe
+candidates, and the learned score and the closeness to the plan being tracked
+(which keeps the selection from flipping every 0.1 s) between equally safe ones. Everything is jittable and vmappable; it runs inside the closed-loop
 `lax.scan` (`evaluate.carplan_actor(post_process=...)`).
 """
 
@@ -61,6 +62,21 @@ class PostProcessConfig:
         keep the learned timing but the lane's geometry.
       snap_blend_s: [s] the snapped proposal's lateral offset from the line
         fades out over this time (it starts at the SDC's pose).
+      consistency_weight: weight of the temporal-consistency score: candidates
+        close to the previous plan (over `consistency_steps`, at the same
+        times) are preferred, so the selection does not flip between similar
+        candidates from one step to the next (each flip is a jolt of
+        acceleration or yaw rate). 0 = off; needs the previous plan. 0.1 was
+        chosen on 128 synthetic-dev scenes: comfort 52 -> 60, CLS 89.6 -> 91.8,
+        AR[95:75] 94.1 -> 93.6 (0.3: comfort 68, AR 92.5).
+      consistency_steps: compared steps (20 = the first 2 s).
+      consistency_scale_m: [m] mean distance at which the score is exp(-1).
+      max_plan_accel: [m/s^2] re-time every candidate (and proposal) along its
+        own path so that it never speeds up faster than this
+        (`limit_acceleration`); braking is left as planned. None (default) =
+        off. nuPlan's comfort bound 2.4 lifts comfort but costs progress and
+        so AR (on 128 synthetic-dev scenes: comfort 52 -> 60, AR[95:75] 94.1 ->
+        91.7); the default keeps AR, the headline metric.
     """
 
     top_n: int = 6
@@ -77,6 +93,10 @@ class PostProcessConfig:
     learned_weight: float = 0.3
     snap_to_reference: bool = True
     snap_blend_s: float = 3.0
+    consistency_weight: float = 0.1
+    consistency_steps: int = 20
+    consistency_scale_m: float = 1.0
+    max_plan_accel: float | None = None
 
     def __post_init__(self):
         if min(self.top_n, self.check_every, self.slow_check_every) < 1 or (
@@ -137,6 +157,81 @@ def snap_to_reference(
     snapped = jnp.concatenate([out_xy, yaw[:, None], vel], -1)
     usable = jnp.sum(seg_ok) >= 1
     return jnp.where(usable, snapped, trajectory)
+
+
+def limit_acceleration(
+    trajectory: jax.Array,
+    speed: jax.Array,
+    max_accel: float,
+    dt: float = datatypes.DT,
+) -> jax.Array:
+    """Re-times a trajectory along its own path so it speeds up at most `max_accel`.
+
+    The first point stays; the speed on segment t (points t - 1 -> t) becomes
+    `min(v_t, v'_{t-1} + max_accel dt)`, `v'_0` the vehicle's current `speed`,
+    so the new arc-length profile never runs ahead of the candidate's and its
+    path, its decelerations and a stop are kept; points are re-laid on the path
+    at the new arc lengths. Only the candidate's own points are used (not the
+    vehicle's position), so a plan the vehicle lags or leads is not distorted.
+
+    Args:
+      trajectory: `(T, 5)` (x, y, yaw, vx, vy), any frame.
+      speed: `()` the vehicle's current speed.
+
+    Returns:
+      `(T, 5)` the re-timed trajectory (yaw interpolated like the position,
+      velocity along it).
+    """
+    xy = trajectory[:, :2]
+    step = jnp.linalg.norm(jnp.diff(xy, axis=0), axis=-1)  # (T-1,)
+    cum = jnp.concatenate([jnp.zeros((1,)), jnp.cumsum(step)])  # (T,)
+
+    def retime(v_prev, v_want):
+        v = jnp.minimum(v_want, v_prev + max_accel * dt)
+        return v, v
+
+    _, v_new = jax.lax.scan(retime, jnp.asarray(speed, jnp.float32), step / dt)
+    s_new = jnp.concatenate([jnp.zeros((1,)), jnp.cumsum(v_new * dt)])
+    s_new = jnp.minimum(s_new, cum[-1])  # (T,)
+    # Point t lies on segment `seg` (points seg -> seg + 1); 'right' skips the
+    # zero-length segments of a stop.
+    seg = jnp.searchsorted(cum, s_new, side="right") - 1
+    seg = jnp.clip(seg, 0, step.shape[0] - 1)
+    frac = jnp.clip((s_new - cum[seg]) / jnp.maximum(step[seg], 1e-9), 0.0, 1.0)
+    new_xy = xy[seg] + frac[:, None] * (xy[seg + 1] - xy[seg])
+    yaw0, yaw1 = trajectory[seg, 2], trajectory[seg + 1, 2]
+    yaw = yaw0 + frac * geometry.wrap_angle(yaw1 - yaw0)
+    v_point = jnp.concatenate([v_new[:1], v_new])
+    vel = v_point[:, None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
+    return jnp.concatenate([new_xy, yaw[:, None], vel], -1)
+
+
+def consistency(
+    candidates: jax.Array,
+    previous: controller.Plan,
+    age: jax.Array,
+    steps: int,
+    scale_m: float,
+) -> jax.Array:
+    """How close each candidate stays to the previous plan, in (0, 1].
+
+    Candidate point j (time now + (j + 1) dt) is compared with the previous
+    plan's point j + age (the same time; its last point past its end):
+    `exp(-mean distance over the first `steps` points / scale_m)`.
+
+    Args:
+      candidates: `(N, T, >=2)` global frame; previous: the plan made `age`
+        steps ago (`(H, 2)` positions).
+
+    Returns:
+      `(N,)` scores; all 0 when `previous.valid` is false.
+    """
+    h = previous.xy.shape[0]
+    steps = min(steps, candidates.shape[1])
+    idx = jnp.clip(jnp.arange(steps) + age, 0, h - 1)
+    ref = previous.xy[idx]  # (steps, 2)
+    dist = jnp.linalg.norm(candidates[:, :steps, :2] - ref[None], axis=-1).mean(-1)
+    return jnp.where(previous.valid, jnp.exp(-dist / scale_m), 0.0)
 
 
 def simulate_plan(
@@ -320,6 +415,8 @@ def select_plan(
     config: PostProcessConfig = PostProcessConfig(),
     ctrl: controller.ControllerConfig = controller.ControllerConfig(),
     proposals: jax.Array | None = None,
+    previous: controller.Plan | None = None,
+    previous_age: jax.Array | int = 0,
 ) -> tuple[jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
     """Picks a plan by rules + learned score (one unbatched scenario).
 
@@ -333,6 +430,9 @@ def select_plan(
       proposals: optional `(C, T, 5)` global-frame alternatives of each
         candidate (e.g. `snap_to_reference`); the top-N candidates' proposals
         are scored too, with their candidate's learned score.
+      previous: the plan being tracked, made `previous_age` steps ago; with
+        `config.consistency_weight > 0` candidates close to it score higher
+        (`consistency`, reported in `terms`).
 
     Returns:
       `(plan (T, 5), index (), final scores (N or 2N,), terms)`: the chosen
@@ -352,6 +452,10 @@ def select_plan(
     sdc = state.object_metadata.sdc_index
     pose = jnp.stack([cur.x[sdc], cur.y[sdc], cur.yaw[sdc]])
     speed = jnp.hypot(cur.vel_x[sdc], cur.vel_y[sdc])
+    if config.max_plan_accel is not None:
+        cand = jax.vmap(
+            lambda tr: limit_acceleration(tr, speed, config.max_plan_accel)
+        )(cand)
 
     def sim(tr):
         plan = controller.Plan(xy=tr[:, :2], yaw=tr[:, 2], valid=jnp.asarray(True))
@@ -374,6 +478,15 @@ def select_plan(
         config,
     )
     final = terms["rule"] + config.learned_weight * probs
+    if previous is not None and config.consistency_weight > 0:
+        terms["consistency"] = consistency(
+            cand,
+            previous,
+            jnp.asarray(previous_age),
+            config.consistency_steps,
+            config.consistency_scale_m,
+        )
+        final = final + config.consistency_weight * terms["consistency"]
     final = jnp.where(top_logits > -1e8, final, -jnp.inf)
     chosen = jnp.argmax(final)
     return cand[chosen], top[chosen % num], final, terms

@@ -12,8 +12,10 @@ invertible bicycle model's action (acceleration, curvature) for the next step:
   vehicle frame; zero when the plan stays within `stop_radius_m` of the vehicle.
 
 Both are clipped to the bicycle model's limits. `planning_actor` wraps any pure
-`plan_fn(params, state, rng) -> Plan` as an SDC actor that replans every
-`replan_every` steps and tracks its last plan in between.
+`plan_fn(params, state, rng) -> (Plan, extra)` as an SDC actor that replans every
+`replan_every` steps and tracks its last plan in between; with `pass_previous`
+the plan function also sees its previous plan (e.g. to keep consecutive plans
+consistent).
 """
 
 from __future__ import annotations
@@ -149,6 +151,7 @@ def planning_actor(
     config: ControllerConfig = ControllerConfig(),
     name: str = "planner",
     extra_init: Any = None,
+    pass_previous: bool = False,
 ) -> agents.Actor:
     """An SDC actor that plans with `plan_fn` and tracks the plan with `track`.
 
@@ -161,6 +164,10 @@ def planning_actor(
       config: controller settings.
       name: actor name.
       extra_init: a pytree shaped like `extra`, used before the first plan.
+      pass_previous: call `plan_fn(params, state, rng, previous)` with the
+        actor's `PlanningActorState` before this replan: the last plan (its
+        `valid` false before the first one), `age` = steps since it was made,
+        and its `extra`.
     """
     if replan_every < 1:
         raise ValueError(f"replan_every must be >= 1, got {replan_every}")
@@ -181,8 +188,11 @@ def planning_actor(
         )
 
     def select_action(params, state, actor_state, rng):
-        def replan(_):
-            plan, extra = plan_fn(params, state, rng)
+        def replan(previous):
+            if pass_previous:
+                plan, extra = plan_fn(params, state, rng, previous)
+            else:
+                plan, extra = plan_fn(params, state, rng)
             return PlanningActorState(
                 plan=plan, age=jnp.zeros((), jnp.int32), extra=extra
             )

@@ -195,3 +195,79 @@ def test_local_road_edges_keep_predecessor_layout():
     full, _ = metrics.signed_distance_to_road_edge(q, jnp.zeros(len(q)), edges)
     near, _ = metrics.signed_distance_to_road_edge(q, jnp.zeros(len(q)), local)
     np.testing.assert_allclose(np.asarray(near), np.asarray(full), atol=1e-6)
+
+
+def test_limit_acceleration_caps_speed_ups_and_keeps_path_and_braking():
+    # From 5 m/s, a candidate that speeds up at 4 m/s^2 along a curve y = x^2/200.
+    v0 = 5.0
+    s = v0 * STEP + 0.5 * 4.0 * STEP**2
+    fast = _traj(s, s**2 / 200.0)
+    out = np.asarray(postprocess.limit_acceleration(jnp.asarray(fast), v0, 2.4))
+    np.testing.assert_allclose(out[0, :2], fast[0, :2])  # the first point stays
+    speed = np.linalg.norm(np.diff(out[:, :2], axis=0), axis=-1) / datatypes.DT
+    # Segment k speeds up by 2.4 m/s^2 from the current speed (t = k dt).
+    np.testing.assert_allclose(speed, v0 + 2.4 * STEP[:-1], atol=2e-3)
+    np.testing.assert_allclose(np.hypot(*out[1:, 3:5].T), speed, atol=2e-3)
+    # Still on the candidate's path, heading along it.
+    np.testing.assert_allclose(out[:, 1], out[:, 0] ** 2 / 200.0, atol=0.03)  # chords
+    np.testing.assert_allclose(out[1:, 2], np.arctan(out[1:, 0] / 100.0), atol=0.01)
+    # Braking and a stop (from 10 m/s) are kept as planned.
+    stop = postprocess.limit_acceleration(jnp.asarray(STOP), 10.0, 2.4)
+    np.testing.assert_allclose(np.asarray(stop)[:, :2], STOP[:, :2], atol=1e-3)
+
+
+def test_consistency_scores_distance_to_the_previous_plan_at_equal_times():
+    prev = controller.Plan(
+        xy=jnp.asarray(STRAIGHT[:, :2]), yaw=jnp.asarray(STRAIGHT[:, 2]), valid=True
+    )
+    # One step later the same motion is the previous plan shifted by one point.
+    later = np.concatenate([STRAIGHT[1:], STRAIGHT[-1:]], 0)
+    side = later + np.array([0.0, 1.0, 0, 0, 0], np.float32)
+    got = np.asarray(
+        postprocess.consistency(jnp.asarray(np.stack([later, side])), prev, 1, 20, 1.0)
+    )
+    np.testing.assert_allclose(got, [1.0, np.exp(-1.0)], rtol=1e-5)
+    assert (
+        got[0]
+        > np.asarray(
+            postprocess.consistency(jnp.asarray(later[None]), prev, 0, 20, 1.0)
+        )[0]
+    )  # compared at the wrong time it is further away
+    invalid = prev.replace(valid=jnp.asarray(False))
+    np.testing.assert_array_equal(
+        np.asarray(
+            postprocess.consistency(jnp.asarray(later[None]), invalid, 1, 20, 1.0)
+        ),
+        [0.0],
+    )
+
+
+def test_consistency_breaks_ties_but_never_overrules_safety():
+    state = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    edges = metrics.prefilter_road_edges(state)
+    left = _traj(X0 + 10.0 * STEP, 0.5)  # two safe candidates 1 m apart
+    right = _traj(X0 + 10.0 * STEP, -0.5)
+    config = postprocess.PostProcessConfig(snap_to_reference=False)
+
+    def pick(cands, logits, previous):
+        plan = controller.Plan(
+            xy=jnp.asarray(previous[:, :2]), yaw=jnp.asarray(previous[:, 2]), valid=True
+        )
+        out = postprocess.select_plan(
+            jnp.asarray(np.stack(cands)),
+            jnp.asarray(logits, jnp.float32),
+            state,
+            edges,
+            _route(),
+            config,
+            previous=plan,
+            previous_age=0,
+        )
+        return int(out[1]), jax.tree.map(np.asarray, out[3])
+
+    # The learned score slightly prefers `left`; the previous plan was `right`.
+    assert pick([left, right], [0.1, 0.0], right)[0] == 1
+    assert pick([left, right], [0.1, 0.0], left)[0] == 0
+    # Following the previous plan off the road is vetoed all the same.
+    idx, terms = pick([VEER, STRAIGHT], [0.0, 0.0], VEER)
+    assert idx == 1 and terms["consistency"][0] == pytest.approx(1.0)

@@ -122,3 +122,33 @@ def test_planning_actor_in_rollout_follows_the_log_plan():
 def test_replan_every_validation():
     with pytest.raises(ValueError, match="replan_every"):
         controller.planning_actor(lambda p, s, r: None, H, replan_every=0)
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_planning_actor_passes_the_previous_plan(every):
+    """With pass_previous the plan function sees the plan it made last and its age."""
+    state = straight_road_scene()
+
+    def plan_fn(params, st, rng, previous):
+        # Encode the time of this plan in its first point; report what came in.
+        xy = jnp.zeros((H, 2)).at[0, 0].set(st.timestep.astype(jnp.float32))
+        plan = controller.Plan(xy=xy, yaw=jnp.zeros(H), valid=jnp.asarray(True))
+        seen = {
+            "valid": previous.plan.valid,
+            "made_at": previous.plan.xy[0, 0],
+            "age": previous.age,
+        }
+        return plan, seen
+
+    init = {"valid": jnp.asarray(False), "made_at": jnp.float32(0), "age": jnp.int32(0)}
+    actor = controller.planning_actor(
+        plan_fn, H, replan_every=every, extra_init=init, pass_previous=True
+    )
+    cfg = rollout.RolloutConfig(agents="log", record_actor_state=True, num_steps=9)
+    out = jax.jit(lambda s: rollout.rollout(s, actor, cfg))(state)
+    seen = jax.tree.map(np.asarray, out.actor_states.extra)
+    replans = np.arange(0, 9, every)
+    assert not seen["valid"][0] and seen["valid"][replans[1:]].all()
+    # Each replan received the plan made `every` steps earlier, aged `every`.
+    np.testing.assert_array_equal(seen["made_at"][replans[1:]], 10 + replans[:-1])
+    np.testing.assert_array_equal(seen["age"][replans[1:]], every)
