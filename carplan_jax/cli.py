@@ -12,9 +12,12 @@ carplan ablate --table A --workdir runs/ablate_A [--seeds 0,1,2] [--steps N]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import asdict
 
 import jax
 import numpy as np
@@ -142,11 +145,19 @@ def _pick_gif_scenes(
     return picks
 
 
-def _post_process_modes(flag: str) -> list:
-    """`--post-process off|on|both` -> the PostProcessConfigs to run (None = off)."""
+def _post_process_modes(flag: str, sets: Sequence[str] = ()) -> list:
+    """`--post-process off|on|both` -> the PostProcessConfigs to run (None = off);
+    `sets` are `--pp-set KEY=VALUE` overrides of `PostProcessConfig` (JSON
+    values: `consistency_weight=0.3`, `max_plan_accel=null`, `weights=[5,5,4]`)."""
+    from carplan_jax import config as _config
     from carplan_jax import postprocess
 
-    on = postprocess.PostProcessConfig()
+    on = _config.override(postprocess.PostProcessConfig(), sets)
+    # JSON lists -> tuples: the config stays hashable and compares to a default.
+    on = dataclasses.replace(
+        on,
+        **{k: tuple(v) for k, v in asdict(on).items() if isinstance(v, list)},
+    )
     return {"off": [None], "on": [on], "both": [None, on]}[flag]
 
 
@@ -174,12 +185,17 @@ def run_eval(args: argparse.Namespace) -> int:
         "batch_size": args.batch_size,
     }
 
-    def run_options(run: str) -> dict:
+    def run_options(run: str, **identity) -> dict:
         return {
             "episodes_path": wl_cli.episode_log(logs, run, args.resume),
-            "identity": {**same, "run": run},
+            "identity": {**same, "run": run, **identity},
         }
 
+    try:
+        pp_modes = _post_process_modes(args.post_process, args.pp_set)
+    except ValueError as err:
+        print(f"error: --pp-set: {err}", file=sys.stderr)
+        return 2
     primary = jax.process_index() == 0
     baselines = [b for b in args.baselines.split(",") if b]
     records, breakdowns = [], []
@@ -197,7 +213,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 **run_options(f"{name}-{mode}"),
             )
             records.append(results.run_record(name, mode, res))
-        for pp in _post_process_modes(args.post_process):
+        for pp in pp_modes:
             name = "CarPLAN" if pp is None else "CarPLAN + post-processing"
             run = f"carplan{'' if pp is None else '_pp'}-{mode}"
             res = evaluate.evaluate_carplan(
@@ -211,9 +227,12 @@ def run_eval(args: argparse.Namespace) -> int:
                 total=scenes.total,
                 description=f"{name}/{mode}",
                 post_process=pp,
-                **run_options(run),
+                # A resumed log must come from the same post-processing settings.
+                **run_options(
+                    run, **({} if pp is None else {"post_process": asdict(pp)})
+                ),
             )
-            extra = {}
+            extra = {} if pp is None else {"post_process": asdict(pp)}
             if not args.no_breakdown and primary:
                 ep = res.episodes
                 failed = np.flatnonzero((ep["OR"] > 0) | (ep["CR"] > 0))
@@ -320,6 +339,7 @@ def run_demo(args: argparse.Namespace) -> int:
         baselines="log,log_plan,constant_velocity,stationary,idm_route",
         no_breakdown=False,
         post_process=args.post_process,
+        pp_set=[],
         batch_size=args.batch_size,
         out=str(out / "eval"),
         episodes_dir=None,
@@ -361,6 +381,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["off", "on", "both"],
         default="off",
         help="hybrid rule-based selection among the top candidates (both: a row each)",
+    )
+    ev.add_argument(
+        "--pp-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a PostProcessConfig field, e.g. consistency_weight=0.3 "
+        "(repeatable; JSON values, null = None)",
     )
     ev.add_argument("--batch-size", type=int, default=16)
     ev.add_argument("--gifs", type=int, default=4, help="worst scenes rendered as GIFs")

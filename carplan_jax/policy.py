@@ -13,6 +13,7 @@ auxiliary predictor are not in the policy params (`init_train` adds them).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -42,17 +43,25 @@ def _vmap_leading(fn, nbatch: int):
     return fn
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def init(key: jax.Array, config: ExperimentConfig) -> Params:
-    """Policy params (scene encoder, decoder, fallback head) for `config`."""
+    """Policy params (scene encoder, decoder, fallback head) for `config`.
+
+    Jitted (`config` static): Flax's init runs the whole forward pass, which op
+    by op takes about a minute on CPU; compiled, it is cached like any program
+    (and equals what `train` initialises, which runs it under `jit` too).
+    """
     dummy = _features.dummy_features(config.features)
     return _net(config).init({"params": key}, dummy, True)["params"]
 
 
+@functools.partial(jax.jit, static_argnums=1)
 def init_train(key: jax.Array, config: ExperimentConfig) -> dict[str, Params]:
     """Training params: `{'policy', 'disp_head', 'predictor'}`.
 
     `disp_head` is `{}` unless `model.use_dpe`; `predictor` is `{}` unless
     `model.use_aux_prediction`. Only `params['policy']` is needed to plan.
+    Jitted like `init`.
     """
     k_pol, k_disp, k_pred = jax.random.split(key, 3)
     cfg = config.model

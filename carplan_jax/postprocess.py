@@ -22,7 +22,8 @@ kernels of nuPlan's closed-loop score (`waymax_lite.nuplan`):
 The selected plan maximises `rule + learned_weight * softmax(logits) +
 consistency_weight * consistency`, so rules decide between safe and unsafe
 candidates, and the learned score and the closeness to the plan being tracked
-(which keeps the selection from flipping every 0.1 s) between equally safe ones. Everything is jittable and vmappable; it runs inside the closed-loop
+(which keeps the selection from flipping every 0.1 s) between equally safe
+ones. Everything is jittable and vmappable; it runs inside the closed-loop
 `lax.scan` (`evaluate.carplan_actor(post_process=...)`).
 """
 

@@ -17,6 +17,10 @@ os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", str(ROOT / ".pytest_cache" / "xla-cache")
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+# The tests run small programs once or a few times: XLA's optimisation passes
+# cost more than they save (a third of the suite's time on 2 cores). Children
+# inherit it, so they share the cached programs of this process and each other.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 WOMD_DIR = ROOT.parent / "shared" / "data" / "womd"
 WOMD_EXAMPLE = WOMD_DIR / "motion_data_one_example.tfrecord"
 WOMD_SCENARIO = WOMD_DIR / "motion_data_one_scenario.tfrecord"

@@ -50,7 +50,12 @@ def test_closed_loop_validator_matches_the_eval_harness():
     assert keys | {evaluate.SELECT_KEY} == set(out)
     # The same numbers as `carplan eval`'s harness on the same scenes.
     ref = evaluate.evaluate_carplan(
-        _params(), TINY, _unstack(dev.states, 2), batch_size=2, progress=False
+        _params(),
+        TINY,
+        _unstack(dev.states, 2),
+        batch_size=2,
+        progress=False,
+        nuplan_score=False,  # not compared here; its compile is a minute
     )
     for k in keys:
         assert out[k] == pytest.approx(ref.summary[k[len("dev/") :]], abs=1e-6), k

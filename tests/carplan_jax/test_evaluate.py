@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from carplan_jax import checkpointing, cli, evaluate, policy
+from carplan_jax import checkpointing, cli, evaluate, policy, postprocess
 from carplan_jax import config as _config
 from waymax_lite import cli as wl_cli
 from waymax_lite import datatypes, results, rollout, synthetic
@@ -48,6 +48,27 @@ def test_actor_in_scan_batched_equals_single(syn_scenes, tiny):
     chex.assert_trees_all_close(
         jax.tree.map(lambda x: x[1], out.metrics), single.metrics, atol=1e-4
     )
+
+
+def test_pp_set_overrides_post_processing_settings(tmp_path, tiny, capsys):
+    (on,) = cli._post_process_modes(
+        "on", ["consistency_weight=0.3", "max_plan_accel=2.4", "weights=[5,5,4]"]
+    )
+    assert (on.consistency_weight, on.max_plan_accel, on.weights) == (
+        0.3,
+        2.4,
+        (5, 5, 4),
+    )
+    assert cli._post_process_modes("both", [])[1] == postprocess.PostProcessConfig()
+    cfg, params = tiny
+    export = checkpointing.export_policy(
+        params, tmp_path / "policy", _config.to_dict(cfg)
+    )
+    args = ["eval", "--checkpoint", str(export), "--num", "1", "--baselines="]
+    rc = cli.main([*args, "--post-process", "on", "--pp-set", "top_m=3", "--quiet"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--pp-set" in err and "top_m" in err and "top_n" in err
 
 
 def test_eval_command_writes_results_and_gif(tmp_path, tiny, capsys):

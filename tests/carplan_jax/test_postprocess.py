@@ -127,14 +127,12 @@ def test_vmap_matches_single():
     logits = jnp.asarray([5.0, 0.0])
     config = postprocess.PostProcessConfig()
     edges = [metrics.prefilter_road_edges(s) for s in states]
-    single = [
-        int(postprocess.select_plan(cands, logits, s, e, _route(), config)[1])
-        for s, e in zip(states, edges, strict=True)
-    ]
 
     def pick(s, e):
         return postprocess.select_plan(cands, logits, s, e, _route(), config)[1]
 
+    one = jax.jit(pick)  # one compile for both scenes (op by op takes a minute)
+    single = [int(one(s, e)) for s, e in zip(states, edges, strict=True)]
     batched = jax.jit(jax.vmap(pick))(
         datatypes.stack_states(states), jax.tree.map(lambda *x: jnp.stack(x), *edges)
     )

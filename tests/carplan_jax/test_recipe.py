@@ -194,19 +194,21 @@ def test_drivable_loss_in_compute_loss_uses_the_target_mode(tiny):
     )
     batch = jax.tree.map(lambda x: jnp.asarray(np.stack([x, x])), sample)
     params = policy.init_train(jax.random.key(0), cfg)
-    _, m = losses.compute_loss(
-        params, batch, jax.random.key(1), cfg, deterministic=True
-    )
-    # recompute by hand on the target mode
-    out, ex = policy.apply_net(params["policy"], batch.features, cfg)
-    r, k, has = losses.target_mode(batch.targets, batch.features, cfg)
-    pred = ex.traj_raw[jnp.arange(2), r, k]
-    want = drivable.drivable_loss(
-        pred,
-        batch.targets.av_future_valid,
-        *(getattr(batch.targets, n) for n in ("edge_xy", "edge_dir", "edge_dir_prev")),
-        batch.targets.edge_valid,
-    )
+
+    # One jitted program (the model and loss op by op take minutes on CPU):
+    # the loss's drivable term and the same term recomputed on the target mode.
+    @jax.jit
+    def both(p, b):
+        _, m = losses.compute_loss(p, b, jax.random.key(1), cfg, deterministic=True)
+        out, ex = policy.apply_net(p["policy"], b.features, cfg)
+        r, k, has = losses.target_mode(b.targets, b.features, cfg)
+        pred = ex.traj_raw[jnp.arange(2), r, k]
+        edges = (b.targets.edge_xy, b.targets.edge_dir, b.targets.edge_dir_prev)
+        return m, drivable.drivable_loss(
+            pred, b.targets.av_future_valid, *edges, b.targets.edge_valid
+        )
+
+    m, want = both(params, batch)
     np.testing.assert_allclose(float(m["drivable"]), float(want), rtol=1e-5)
     assert float(m["drivable"]) > 0  # the AV's circles cross the edge at y = 0.5
 
