@@ -17,7 +17,6 @@ import pathlib
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict
 
 import jax
 import numpy as np
@@ -156,7 +155,11 @@ def _post_process_modes(flag: str, sets: Sequence[str] = ()) -> list:
     # JSON lists -> tuples: the config stays hashable and compares to a default.
     on = dataclasses.replace(
         on,
-        **{k: tuple(v) for k, v in asdict(on).items() if isinstance(v, list)},
+        **{
+            k: tuple(v)
+            for k, v in dataclasses.asdict(on).items()
+            if isinstance(v, list)
+        },
     )
     return {"off": [None], "on": [on], "both": [None, on]}[flag]
 
@@ -229,10 +232,11 @@ def run_eval(args: argparse.Namespace) -> int:
                 post_process=pp,
                 # A resumed log must come from the same post-processing settings.
                 **run_options(
-                    run, **({} if pp is None else {"post_process": asdict(pp)})
+                    run,
+                    **({} if pp is None else {"post_process": dataclasses.asdict(pp)}),
                 ),
             )
-            extra = {} if pp is None else {"post_process": asdict(pp)}
+            extra = {} if pp is None else {"post_process": dataclasses.asdict(pp)}
             if not args.no_breakdown and primary:
                 ep = res.episodes
                 failed = np.flatnonzero((ep["OR"] > 0) | (ep["CR"] > 0))
