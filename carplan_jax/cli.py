@@ -152,15 +152,6 @@ def _post_process_modes(flag: str, sets: Sequence[str] = ()) -> list:
     from carplan_jax import postprocess
 
     on = _config.override(postprocess.PostProcessConfig(), sets)
-    # JSON lists -> tuples: the config stays hashable and compares to a default.
-    on = dataclasses.replace(
-        on,
-        **{
-            k: tuple(v)
-            for k, v in dataclasses.asdict(on).items()
-            if isinstance(v, list)
-        },
-    )
     return {"off": [None], "on": [on], "both": [None, on]}[flag]
 
 
@@ -219,6 +210,7 @@ def run_eval(args: argparse.Namespace) -> int:
         for pp in pp_modes:
             name = "CarPLAN" if pp is None else "CarPLAN + post-processing"
             run = f"carplan{'' if pp is None else '_pp'}-{mode}"
+            settings = {} if pp is None else {"post_process": dataclasses.asdict(pp)}
             res = evaluate.evaluate_carplan(
                 params,
                 config,
@@ -231,12 +223,9 @@ def run_eval(args: argparse.Namespace) -> int:
                 description=f"{name}/{mode}",
                 post_process=pp,
                 # A resumed log must come from the same post-processing settings.
-                **run_options(
-                    run,
-                    **({} if pp is None else {"post_process": dataclasses.asdict(pp)}),
-                ),
+                **run_options(run, **settings),
             )
-            extra = {} if pp is None else {"post_process": dataclasses.asdict(pp)}
+            extra = dict(settings)
             if not args.no_breakdown and primary:
                 ep = res.episodes
                 failed = np.flatnonzero((ep["OR"] > 0) | (ep["CR"] > 0))

@@ -562,6 +562,8 @@ def _parse_value(raw: str, current: Any, where: str) -> Any:
         return float(value)
     if isinstance(current, str) and not isinstance(value, str):
         return raw
+    if isinstance(current, tuple) and isinstance(value, list):
+        return tuple(value)  # JSON has no tuples; keep the config hashable
     return value
 
 

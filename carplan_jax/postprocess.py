@@ -184,8 +184,8 @@ def limit_acceleration(
       velocity along it).
     """
     xy = trajectory[:, :2]
-    step = jnp.linalg.norm(jnp.diff(xy, axis=0), axis=-1)  # (T-1,)
-    cum = jnp.concatenate([jnp.zeros((1,)), jnp.cumsum(step)])  # (T,)
+    cum = geometry.polyline_arc_length(xy)  # (T,)
+    step = jnp.diff(cum)  # (T-1,)
 
     def retime(v_prev, v_want):
         v = jnp.minimum(v_want, v_prev + max_accel * dt)
