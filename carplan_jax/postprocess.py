@@ -1,7 +1,9 @@
 """Hybrid post-processing: rule-based scoring of CarPLAN's top candidates.
 
 CarPLAN follows PLUTO (and STR / PDM) here: the learned planner proposes, rules
-dispose. For the `top_n` candidates by learned score, each plan is
+dispose. For the `top_n` candidates by learned score and their proposals (the
+speed profile laid on the reference line, `snap_to_reference`; the path driven
+up to 1.2x faster, `speed_up`), each plan is
 forward-simulated for `horizon` steps with the closed-loop controller
 (`waymax_lite.controller.track`) and the bicycle model, against the other objects
 projected at constant velocity from their current state (the policy export does
@@ -42,7 +44,8 @@ class PostProcessConfig:
     """Settings of the hybrid post-processing.
 
     Attributes:
-      top_n: candidates (by learned score) that are simulated and scored.
+      top_n: candidates (by learned score) that are simulated and scored, each
+        with its proposals (snapped, sped up).
       horizon: simulated steps (40 = 4 s).
       check_every: steps between collision checks.
       slow_check_every: steps between the costlier TTC and drivable checks.
@@ -78,9 +81,20 @@ class PostProcessConfig:
         off. nuPlan's comfort bound 2.4 lifts comfort but costs progress and
         so AR (on 128 synthetic-dev scenes: comfort 52 -> 60, AR[95:75] 94.1 ->
         91.7); the default keeps AR, the headline metric.
+      speed_factors: for each factor f, the top-N candidates are also scored
+        re-timed along their own paths at up to f times their speed
+        (`speed_up`, PDM-style speed proposals with the learned geometry), so
+        the progress term can pick a faster safe plan when the model is
+        cautious (in turns it drives slower than the log, and AR counts an
+        episode below 95 % of the log's progress as a partial miss). () = off.
+        (1.2,) with top_n 4 was chosen on 128 synthetic-dev scenes: AR[95:75]
+        93.6 -> 95.5 at the same CR, with as many rollouts as before (4 x 3
+        instead of 6 x 2); 1.4: 95.2.
+      speed_ramp_s: [s] the time over which a speed proposal's rate ramps from
+        1 to f (it starts at the candidate's own speed).
     """
 
-    top_n: int = 6
+    top_n: int = 4
     horizon: int = 40
     check_every: int = 2
     slow_check_every: int = 4
@@ -98,6 +112,8 @@ class PostProcessConfig:
     consistency_steps: int = 20
     consistency_scale_m: float = 1.0
     max_plan_accel: float | None = None
+    speed_factors: tuple[float, ...] = (1.2,)
+    speed_ramp_s: float = 2.0
 
     def __post_init__(self):
         if min(self.top_n, self.check_every, self.slow_check_every) < 1 or (
@@ -205,6 +221,59 @@ def limit_acceleration(
     v_point = jnp.concatenate([v_new[:1], v_new])
     vel = v_point[:, None] * jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], -1)
     return jnp.concatenate([new_xy, yaw[:, None], vel], -1)
+
+
+def speed_up(
+    trajectory: jax.Array,
+    start: jax.Array,
+    factor: float,
+    ramp_s: float = 2.0,
+    dt: float = datatypes.DT,
+) -> jax.Array:
+    """A trajectory re-timed along its own path to run up to `factor` times faster.
+
+    Point i (time `tau_i = (i + 1) dt`) is the trajectory at the warped time
+    `w(tau) = tau + (factor - 1) (tau^2 / (2 R) if tau < R else tau - R / 2)`,
+    `R = ramp_s`: the rate `dw / dtau` ramps from 1 (so the proposal starts at
+    the candidate's own speed) to `factor`. Past the trajectory's end it stays
+    at its last point. Path, stops and the order of events are kept.
+
+    Args:
+      trajectory: `(T, 5)` (x, y, yaw, vx, vy), any frame.
+      start: `(3,)` the pose at time 0 (x, y, yaw) in the same frame.
+
+    Returns:
+      `(T, 5)` the re-timed trajectory (velocities scaled by the rate).
+    """
+    num_t = trajectory.shape[0]
+    knots = dt * jnp.arange(num_t + 1, dtype=jnp.float32)  # 0, tau_1 .. tau_T
+    tau = knots[1:]
+    ramp = max(ramp_s, dt)
+    warped = tau + (factor - 1.0) * jnp.where(
+        tau < ramp, tau**2 / (2 * ramp), tau - ramp / 2
+    )
+    warped = jnp.minimum(warped, knots[-1])
+    rate = jnp.where(
+        warped < knots[-1], 1.0 + (factor - 1.0) * jnp.minimum(tau / ramp, 1.0), 0.0
+    )
+    xy = jnp.concatenate([start[None, :2], trajectory[:, :2]], 0)
+    yaw = jnp.concatenate([start[None, 2], trajectory[:, 2]])
+    yaw = yaw[0] + jnp.concatenate(
+        [jnp.zeros((1,)), jnp.cumsum(geometry.wrap_angle(jnp.diff(yaw)))]
+    )
+    vel = jnp.concatenate([trajectory[:1, 3:5], trajectory[:, 3:5]], 0)
+    at = lambda v: jnp.interp(warped, knots, v)  # noqa: E731
+    out = jnp.stack(
+        [
+            at(xy[:, 0]),
+            at(xy[:, 1]),
+            geometry.wrap_angle(at(yaw)),
+            at(vel[:, 0]) * rate,
+            at(vel[:, 1]) * rate,
+        ],
+        -1,
+    )
+    return out
 
 
 def consistency(
@@ -436,22 +505,31 @@ def select_plan(
         (`consistency`, reported in `terms`).
 
     Returns:
-      `(plan (T, 5), index (), final scores (N or 2N,), terms)`: the chosen
+      `(plan (T, 5), index (), final scores (N x blocks,), terms)`: the chosen
       plan, the index into C of the candidate it comes from, and the combined
-      scores and rule terms of the scored set (top-N, then their proposals).
+      scores and rule terms of the scored set (top-N, then their proposals,
+      then one block per `config.speed_factors` entry).
     """
     num = min(config.top_n, logits.shape[0])
     top_logits, top = jax.lax.top_k(logits, num)
     probs = jax.nn.softmax(logits)[top]
     cand = trajectories[top]  # (N, T, 5)
-    if proposals is not None:
-        cand = jnp.concatenate([cand, proposals[top]], 0)
-        probs = jnp.concatenate([probs, probs])
-        top_logits = jnp.concatenate([top_logits, top_logits])
     horizon = min(config.horizon, trajectories.shape[1])
     cur = jax.tree.map(lambda a: a[:, 0], state.current_sim_trajectory)
     sdc = state.object_metadata.sdc_index
     pose = jnp.stack([cur.x[sdc], cur.y[sdc], cur.yaw[sdc]])
+    blocks = [cand]
+    if proposals is not None:
+        blocks.append(proposals[top])
+    for factor in config.speed_factors:
+        blocks.append(
+            jax.vmap(lambda tr, f=factor: speed_up(tr, pose, f, config.speed_ramp_s))(
+                cand
+            )
+        )
+    cand = jnp.concatenate(blocks, 0)
+    probs = jnp.tile(probs, len(blocks))
+    top_logits = jnp.tile(top_logits, len(blocks))
     speed = jnp.hypot(cur.vel_x[sdc], cur.vel_y[sdc])
     if config.max_plan_accel is not None:
         cand = jax.vmap(

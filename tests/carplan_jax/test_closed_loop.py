@@ -165,7 +165,8 @@ def test_post_processing_runs_inside_the_closed_loop():
     extra = jax.device_get(out.actor_states.extra)
     assert extra["pp_rule"].shape == (5,)
     assert np.all((extra["pp_rule"] >= 0.0) & (extra["pp_rule"] <= 1.0))
-    assert np.all(extra["pp_num_safe"] <= 2 * pp.top_n)
+    scored = (2 + len(pp.speed_factors)) * pp.top_n  # candidates, snapped, sped up
+    assert np.all(extra["pp_num_safe"] <= scored)
     # Without road edges in the inputs, the post-processing actor cannot run.
     with pytest.raises(ValueError, match="road_edges=True"):
         plain = evaluate.scenario_inputs(scenes[0], TINY)

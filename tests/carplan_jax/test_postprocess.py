@@ -48,7 +48,8 @@ def _traj(x, y):
 
 
 def _pick(state, cands, logits, **cfg):
-    config = postprocess.PostProcessConfig(**cfg)
+    # The rule terms of the candidates themselves (no speed proposals) unless asked.
+    config = postprocess.PostProcessConfig(**{"speed_factors": (), **cfg})
     edges = metrics.prefilter_road_edges(state)
     _, idx, final, terms = jax.jit(
         lambda c, lg: postprocess.select_plan(c, lg, state, edges, _route(), config)
@@ -168,7 +169,7 @@ def test_snapped_proposal_rescues_an_understeering_candidate():
     # The only learned candidate leaves the road; its proposal on the route
     # line (y = 0) keeps its speed and stays on the road.
     state = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
-    config = postprocess.PostProcessConfig()
+    config = postprocess.PostProcessConfig(speed_factors=())
     edges = metrics.prefilter_road_edges(state)
     cands = jnp.asarray(VEER[None])
     proposal = jnp.asarray(STRAIGHT[None])
@@ -269,3 +270,47 @@ def test_consistency_breaks_ties_but_never_overrules_safety():
     # Following the previous plan off the road is vetoed all the same.
     idx, terms = pick([VEER, STRAIGHT], [0.0, 0.0], VEER)
     assert idx == 1 and terms["consistency"][0] == pytest.approx(1.0)
+
+
+def test_speed_up_ramps_to_the_factor_along_the_same_path():
+    # 8 m/s along the curve y = x^2 / 200 from the origin.
+    s = 8.0 * STEP
+    curve = _traj(s, s**2 / 200.0)
+    start = jnp.zeros(3)
+    same = np.asarray(postprocess.speed_up(jnp.asarray(curve), start, 1.0))
+    np.testing.assert_allclose(same[:, :2], curve[:, :2], atol=1e-4)
+    out = np.asarray(postprocess.speed_up(jnp.asarray(curve), start, 1.5, ramp_s=2.0))
+    # x runs at 8 m/s on the candidate, so x' / 8 is the warp rate.
+    rate = np.diff(out[:, 0], prepend=0.0) / datatypes.DT / 8.0
+    # w(dt) = dt (1 + 0.5 dt / (2 R)): it starts at the candidate's own speed.
+    assert rate[0] == pytest.approx(1 + 0.5 * 0.1 / 4.0, rel=1e-3)
+    np.testing.assert_allclose(rate[9], 1 + 0.5 * 0.95 / 2.0, rtol=1e-3)  # ramping
+    np.testing.assert_allclose(rate[20:55], 1.5, rtol=1e-3)  # 1.5 x after it
+    # On the candidate's path, heading along it; past its end it stays there.
+    np.testing.assert_allclose(out[:, 1], out[:, 0] ** 2 / 200.0, atol=0.02)
+    np.testing.assert_allclose(out[:60, 2], np.arctan(out[:60, 0] / 100.0), atol=0.01)
+    np.testing.assert_allclose(out[-1, :2], curve[-1, :2], atol=1e-4)
+    np.testing.assert_allclose(out[-1, 3:5], 0.0)
+
+
+def test_speed_proposal_wins_when_safe_and_never_when_it_crashes():
+    # A cautious candidate (6 m/s from 10 m/s) on an empty road: its 1.5x
+    # speed-up is safe and makes more progress, so it is chosen (and reported
+    # as the candidate it came from).
+    slow_x = X0 + 10.0 * T_STOP - 1.0 * T_STOP**2 + 6.0 * (STEP - T_STOP)
+    slow = _traj(slow_x, 0.0)
+    empty = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    idx, final, terms = _pick(
+        empty, [slow, STOP], [3.0, 0.0], top_n=2, speed_factors=(1.5,)
+    )
+    assert final.shape == (4,)  # 2 candidates, then their 2 speed-ups
+    assert idx == 0 and int(np.argmax(final)) == 2
+    assert terms["progress"][2] == pytest.approx(1.0) and terms["progress"][0] < 0.9
+    # A stopped car 40 m ahead of the SDC: the speed-up reaches it within 4 s,
+    # the cautious candidate stays 7 m behind it.
+    blocked = _state(speeds=(10.0, 0.0), starts=(0.0, 50.0), lanes=(0.0, 0.0))
+    _, final, terms = _pick(
+        blocked, [slow, STOP], [3.0, 0.0], top_n=2, speed_factors=(1.5,)
+    )
+    assert terms["nac"][2] == 0.0 and terms["nac"][0] == 1.0
+    assert int(np.argmax(final)) == 0
