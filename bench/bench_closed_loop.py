@@ -84,7 +84,29 @@ def main(argv=None):
         action="store_true",
         help="also time the hybrid post-processing and report its cost ratio",
     )
+    p.add_argument(
+        "--pp-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a PostProcessConfig override, as in `carplan eval` (repeatable)",
+    )
+    p.add_argument(
+        "--pp-variant",
+        action="append",
+        default=[],
+        metavar="K=V,K=V",
+        help="also time this PostProcessConfig (overrides comma-separated), "
+        "e.g. the previous default top_n=6,speed_factors=[]",
+    )
     args = p.parse_args(argv)
+    pp_configs = [
+        (args.pp_set, _config.override(postprocess.PostProcessConfig(), args.pp_set))
+    ]
+    pp_configs += [
+        (v.split(","), _config.override(postprocess.PostProcessConfig(), v.split(",")))
+        for v in args.pp_variant
+    ]
     syn = synthetic.SyntheticConfig()
     scenes = [
         synthetic.generate_scenario("synthetic-val", k, syn)[0]
@@ -104,7 +126,7 @@ def main(argv=None):
             r = bench(name, b, scenes, inputs, args.repeats, args.agents)
             print(json.dumps(r), file=sys.stderr)
             results.append(r)
-            if args.post_process:
+            for sets, pp_config in pp_configs if args.post_process else ():
                 pp = bench(
                     name,
                     b,
@@ -112,8 +134,9 @@ def main(argv=None):
                     inputs,
                     args.repeats,
                     args.agents,
-                    postprocess.PostProcessConfig(),
+                    pp_config,
                 )
+                pp["pp_set"] = list(sets)
                 pp["post_process_cost"] = round(
                     pp["rollout_s_median"] / r["rollout_s_median"], 2
                 )
