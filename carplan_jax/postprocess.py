@@ -262,7 +262,11 @@ def speed_up(
         [jnp.zeros((1,)), jnp.cumsum(geometry.wrap_angle(jnp.diff(yaw)))]
     )
     vel = jnp.concatenate([trajectory[:1, 3:5], trajectory[:, 3:5]], 0)
-    at = lambda v: jnp.interp(warped, knots, v)  # noqa: E731
+    # The knots are uniform in time: index arithmetic, not a search per point.
+    pos = warped / dt
+    lo = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, num_t - 1)
+    frac = pos - lo
+    at = lambda v: v[lo] + frac * (v[lo + 1] - v[lo])  # noqa: E731
     out = jnp.stack(
         [
             at(xy[:, 0]),
