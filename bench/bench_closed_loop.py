@@ -100,12 +100,10 @@ def main(argv=None):
         "e.g. the previous default top_n=6,speed_factors=[]",
     )
     args = p.parse_args(argv)
+    pp_sets = [args.pp_set] + [v.split(",") for v in args.pp_variant]
     pp_configs = [
-        (args.pp_set, _config.override(postprocess.PostProcessConfig(), args.pp_set))
-    ]
-    pp_configs += [
-        (v.split(","), _config.override(postprocess.PostProcessConfig(), v.split(",")))
-        for v in args.pp_variant
+        (sets, _config.override(postprocess.PostProcessConfig(), sets))
+        for sets in pp_sets
     ]
     syn = synthetic.SyntheticConfig()
     scenes = [

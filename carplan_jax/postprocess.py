@@ -257,17 +257,14 @@ def speed_up(
         warped < knots[-1], 1.0 + (factor - 1.0) * jnp.minimum(tau / ramp, 1.0), 0.0
     )
     xy = jnp.concatenate([start[None, :2], trajectory[:, :2]], 0)
-    yaw = jnp.concatenate([start[None, 2], trajectory[:, 2]])
-    yaw = yaw[0] + jnp.concatenate(
-        [jnp.zeros((1,)), jnp.cumsum(geometry.wrap_angle(jnp.diff(yaw)))]
-    )
+    yaw = geometry.unwrap_angle(jnp.concatenate([start[None, 2], trajectory[:, 2]]))
     vel = jnp.concatenate([trajectory[:1, 3:5], trajectory[:, 3:5]], 0)
     # The knots are uniform in time: index arithmetic, not a search per point.
     pos = warped / dt
     lo = jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, num_t - 1)
     frac = pos - lo
     at = lambda v: v[lo] + frac * (v[lo + 1] - v[lo])  # noqa: E731
-    out = jnp.stack(
+    return jnp.stack(
         [
             at(xy[:, 0]),
             at(xy[:, 1]),
@@ -277,7 +274,6 @@ def speed_up(
         ],
         -1,
     )
-    return out
 
 
 def consistency(

@@ -15,6 +15,14 @@ def wrap_angle(angle: jax.Array) -> jax.Array:
     return (angle + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
+def unwrap_angle(angle: jax.Array) -> jax.Array:
+    """A heading track `(..., S)` continuous along its last axis (no 2 pi jumps)."""
+    steps = wrap_angle(jnp.diff(angle, axis=-1))
+    return angle[..., :1] + jnp.concatenate(
+        [jnp.zeros_like(angle[..., :1]), jnp.cumsum(steps, axis=-1)], -1
+    )
+
+
 def rotation_matrix(yaw: jax.Array) -> jax.Array:
     """`(..., 2, 2)` CCW rotation by `yaw`."""
     c, s = jnp.cos(yaw), jnp.sin(yaw)

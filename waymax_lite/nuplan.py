@@ -437,9 +437,7 @@ def comfort_signals(
         for d in (1, 2)
     ]
     d1, d2 = mats
-    yaw_u = yaw[0] + jnp.concatenate(
-        [jnp.zeros((1,)), jnp.cumsum(geometry.wrap_angle(jnp.diff(yaw)))]
-    )
+    yaw_u = geometry.unwrap_angle(yaw)
     ax, ay = d2 @ x, d2 @ y
     c, s = jnp.cos(yaw), jnp.sin(yaw)
     lon = ax * c + ay * s

@@ -100,3 +100,17 @@ def test_zero_size_boxes_never_overlap():
     assert not _both_ways([1.0, 1.0, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 0.0, 0.0])
     # A zero-width (segment) box also has no area to share.
     assert not _both_ways(big, [0.0, 0.0, 3.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+def test_unwrap_angle_removes_the_2pi_jumps(batch):
+    # A steady left turn through +-pi (wrapped), and its continuous truth.
+    truth = 3.0 + 0.1 * np.arange(20)
+    wrapped = np.asarray(geometry.wrap_angle(jnp.asarray(truth)))
+    assert np.abs(np.diff(wrapped)).max() > 6.0  # the wrapped track jumps
+    track = jnp.broadcast_to(jnp.asarray(wrapped), batch + (20,))
+    out = np.asarray(geometry.unwrap_angle(track))
+    assert out.shape == batch + (20,)
+    np.testing.assert_allclose(
+        out, np.broadcast_to(truth - truth[0] + wrapped[0], out.shape), atol=1e-5
+    )
