@@ -105,6 +105,89 @@ def has_overlap(box_a: jax.Array, box_b: jax.Array) -> jax.Array:
     return jnp.all(overlap > 0, axis=-1)
 
 
+def _sat_projection(
+    box_a: jax.Array, box_b: jax.Array, rel_vel: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Per separating axis (the 2 axes of each box): the projected offset of b's
+    centre from a's `(..., 4)`, its rate of change when b moves at `rel_vel`
+    relative to a, and the sum of both boxes' projected half extents."""
+    axes_a = _box_axes(box_a[..., 4])  # (..., 2, 2): rows = length, width axis
+    axes_b = _box_axes(box_b[..., 4])
+    axes_a, axes_b = jnp.broadcast_arrays(axes_a, axes_b)
+    axes = jnp.concatenate([axes_a, axes_b], axis=-2)  # (..., 4, 2)
+    offset = jnp.einsum("...kd,...d->...k", axes, box_b[..., :2] - box_a[..., :2])
+    rate = jnp.einsum("...kd,...d->...k", axes, rel_vel)
+
+    def half_extent(axes_box, box):  # (..., 4)
+        half = jnp.stack([box[..., 2], box[..., 3]], -1) / 2  # (..., 2)
+        cos = jnp.abs(jnp.einsum("...kd,...jd->...kj", axes, axes_box))  # (..., 4, 2)
+        return jnp.einsum("...kj,...j->...k", cos, half)
+
+    return offset, rate, half_extent(axes_a, box_a) + half_extent(axes_b, box_b)
+
+
+def overlap_interval(
+    box_a: jax.Array, vel_a: jax.Array, box_b: jax.Array, vel_b: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """The open time interval over which two translating boxes overlap.
+
+    Each box keeps its heading and moves at its constant velocity `(..., 2)`; at
+    time t the boxes overlap (in `has_overlap`'s strict sense) iff
+    `enter < t < exit`, t over all reals (negative = the past).
+
+    Returns:
+      `(enter, exit)`, each `(...)`; `enter >= exit` when they never overlap.
+    """
+    offset, rate, radius = _sat_projection(box_a, box_b, vel_b - vel_a)
+    moving = rate != 0
+    safe = jnp.where(moving, rate, 1.0)
+    t1, t2 = (-radius - offset) / safe, (radius - offset) / safe
+    inside = jnp.abs(offset) < radius  # a static axis: always or never
+    enter = jnp.where(moving, jnp.minimum(t1, t2), jnp.where(inside, -jnp.inf, jnp.inf))
+    exit_ = jnp.where(moving, jnp.maximum(t1, t2), jnp.where(inside, jnp.inf, -jnp.inf))
+    return enter.max(-1), exit_.min(-1)
+
+
+def first_overlap_time(
+    box_a: jax.Array,
+    vel_a: jax.Array,
+    box_b: jax.Array,
+    vel_b: jax.Array,
+    dt: float,
+    num_steps: int,
+) -> jax.Array:
+    """Earliest of `t = dt, 2 dt, ..., num_steps dt` at which two translating
+    boxes overlap; inf if none.
+
+    The same answer as `has_overlap` of the moved boxes at every sample time,
+    from `overlap_interval` instead of `num_steps` overlap tests. The samples
+    around the interval's start are tested directly, so float rounding of the
+    entry time cannot move the answer by a step.
+
+    Args:
+      box_a, box_b: `(..., 5)` boxes at t = 0; vel_a, vel_b: `(..., 2)`.
+
+    Returns:
+      `(...)` float32 seconds.
+    """
+    offset, rate, radius = _sat_projection(box_a, box_b, vel_b - vel_a)
+    enter, exit_ = overlap_interval(box_a, vel_a, box_b, vel_b)
+    dt32 = jnp.float32(dt)
+    start = jnp.floor(jnp.clip(enter, 0.0, (num_steps + 1) * dt) / dt32) + 1.0
+    start = jnp.where(exit_ > enter, start, jnp.float32(num_steps + 2))
+    first = jnp.full(start.shape, jnp.inf, jnp.float32)
+    for shift in (1.0, 0.0, -1.0):  # the earliest passing sample wins
+        k = start + shift
+        tau = dt32 * k
+        hit = (
+            jnp.all(jnp.abs(offset + rate * tau[..., None]) < radius, axis=-1)
+            & (k >= 1)
+            & (k <= num_steps)
+        )
+        first = jnp.where(hit, tau, first)
+    return first
+
+
 def pairwise_overlap(boxes: jax.Array, valid: jax.Array) -> jax.Array:
     """All-pairs overlap of `(..., N, 5)` boxes -> `(..., N, N)` bool, diagonal False.
 

@@ -383,19 +383,20 @@ def min_ttc(
     Returns:
       `()` float32 seconds; inf if none within the horizon.
     """
-    taus = dt * jnp.arange(1, int(round(horizon_s / dt)) + 1, dtype=jnp.float32)
     local = geometry.to_frame(other_box[:, :2], ego_box[:2], ego_box[4])
     relevant = other_valid & (local[:, 0] > 0)
     relevant &= ~geometry.has_overlap(ego_box[None], other_box)
-
-    def moved(box, vel, tau):
-        return box.at[..., :2].add(vel * tau)
-
-    ego_t = jax.vmap(lambda tau: moved(ego_box, ego_vel, tau))(taus)  # (H, 5)
-    oth_t = jax.vmap(lambda tau: moved(other_box, other_vel, tau))(taus)  # (H, A, 5)
-    hits = geometry.has_overlap(ego_t[:, None], oth_t) & relevant[None]  # (H, A)
-    first = jnp.where(jnp.any(hits, -1), taus, jnp.inf)
-    return jnp.min(first)
+    # Exact swept-box arithmetic: the answer of an overlap test at every sample
+    # time, at the cost of one (it is most of the post-processing's time).
+    first = geometry.first_overlap_time(
+        ego_box[None],
+        ego_vel[None],
+        other_box,
+        other_vel,
+        dt,
+        int(round(horizon_s / dt)),
+    )  # (A,)
+    return jnp.min(jnp.where(relevant, first, jnp.inf))
 
 
 # --------------------------------------------------------------------------------

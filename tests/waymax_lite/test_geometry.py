@@ -114,3 +114,67 @@ def test_unwrap_angle_removes_the_2pi_jumps(batch):
     np.testing.assert_allclose(
         out, np.broadcast_to(truth - truth[0] + wrapped[0], out.shape), atol=1e-5
     )
+
+
+def _sampled_first_overlap(box_a, vel_a, box_b, vel_b, dt, num_steps):
+    """The definition: an overlap test of the moved boxes at every sample."""
+    taus = dt * jnp.arange(1, num_steps + 1, dtype=jnp.float32)
+
+    def shift(box, vel):  # (..., S, 5) at every sample
+        moved = vel[..., None, :] * taus[:, None]
+        return box[..., None, :] + jnp.concatenate(
+            [moved, jnp.zeros(moved.shape[:-1] + (3,))], -1
+        )
+
+    hits = geometry.has_overlap(shift(box_a, vel_a), shift(box_b, vel_b))
+    return jnp.min(jnp.where(hits, taus, jnp.inf), -1)
+
+
+def test_overlap_interval_head_on_and_parallel():
+    a = jnp.array([0.0, 0.0, 4.0, 2.0, 0.0])
+    b = jnp.array([10.0, 0.0, 4.0, 2.0, 0.0])
+    # Closing at 4 m/s with a 6 m bumper gap: overlap for t in (1.5, 3.5).
+    enter, exit_ = geometry.overlap_interval(a, jnp.zeros(2), b, jnp.array([-4.0, 0.0]))
+    assert float(enter) == pytest.approx(1.5) and float(exit_) == pytest.approx(3.5)
+    # Side by side in the next lane, same velocity: never.
+    c = jnp.array([0.0, 3.0, 4.0, 2.0, 0.0])
+    v = jnp.array([5.0, 0.0])
+    enter, exit_ = geometry.overlap_interval(a, v, c, v)
+    assert float(enter) >= float(exit_)
+    assert float(geometry.first_overlap_time(a, v, c, v, 0.1, 30)) == np.inf
+    # Overlapping and moving together: always, so the first sample.
+    d = jnp.array([1.0, 0.5, 4.0, 2.0, 0.3])
+    assert float(geometry.first_overlap_time(a, v, d, v, 0.1, 30)) == pytest.approx(0.1)
+
+
+@pytest.mark.parametrize("num_steps", [10, 30])
+def test_first_overlap_time_matches_testing_every_sample(num_steps):
+    rng = np.random.default_rng(num_steps)
+    n = 4000
+    box_a = np.concatenate(
+        [
+            rng.uniform(-2, 2, (n, 2)),
+            rng.uniform(0.5, 6, (n, 2)),
+            rng.uniform(-4, 4, (n, 1)),
+        ],
+        -1,
+    )
+    box_b = np.concatenate(
+        [
+            rng.uniform(-25, 25, (n, 2)),
+            rng.uniform(0.5, 6, (n, 2)),
+            rng.uniform(-4, 4, (n, 1)),
+        ],
+        -1,
+    )
+    vel_a, vel_b = rng.uniform(-15, 15, (n, 2)), rng.uniform(-15, 15, (n, 2))
+    vel_b[: n // 8] = vel_a[: n // 8]  # no relative motion
+    vel_b[n // 8 : n // 4, 1] = vel_a[n // 8 : n // 4, 1]  # one static axis pair
+    args = [jnp.asarray(x, jnp.float32) for x in (box_a, vel_a, box_b, vel_b)]
+    got = jax.jit(geometry.first_overlap_time, static_argnums=(4, 5))(
+        *args, 0.1, num_steps
+    )
+    want = _sampled_first_overlap(*args, 0.1, num_steps)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    hits = np.isfinite(np.asarray(want))
+    assert 0.05 * n < hits.sum() < 0.95 * n  # both outcomes are exercised
