@@ -138,7 +138,11 @@ def overlap_interval(
     Returns:
       `(enter, exit)`, each `(...)`; `enter >= exit` when they never overlap.
     """
-    offset, rate, radius = _sat_projection(box_a, box_b, vel_b - vel_a)
+    return _interval(*_sat_projection(box_a, box_b, vel_b - vel_a))
+
+
+def _interval(offset, rate, radius):
+    """`overlap_interval` from `_sat_projection`'s terms."""
     moving = rate != 0
     safe = jnp.where(moving, rate, 1.0)
     t1, t2 = (-radius - offset) / safe, (radius - offset) / safe
@@ -171,7 +175,7 @@ def first_overlap_time(
       `(...)` float32 seconds.
     """
     offset, rate, radius = _sat_projection(box_a, box_b, vel_b - vel_a)
-    enter, exit_ = overlap_interval(box_a, vel_a, box_b, vel_b)
+    enter, exit_ = _interval(offset, rate, radius)
     dt32 = jnp.float32(dt)
     start = jnp.floor(jnp.clip(enter, 0.0, (num_steps + 1) * dt) / dt32) + 1.0
     start = jnp.where(exit_ > enter, start, jnp.float32(num_steps + 2))
