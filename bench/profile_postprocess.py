@@ -74,26 +74,7 @@ def main(argv=None) -> None:
 
     def plan_and_select(state, inp):  # as evaluate.carplan_actor, no previous plan
         feats, out = plan(state, inp)
-        r, k = out.logits.shape
-        flat = out.trajectories.reshape((r * k,) + out.trajectories.shape[-2:])
-        snap = jax.vmap(
-            jax.vmap(
-                lambda tr, pos, ok: postprocess.snap_to_reference(
-                    tr, pos, ok, pp.snap_blend_s
-                ),
-                in_axes=(0, None, None),
-            )
-        )(out.trajectories, feats.ref_pos, feats.ref_valid)
-        return postprocess.select_plan(
-            policy.to_global(flat, state),
-            out.logits.reshape(r * k),
-            state,
-            inp.road_edges,
-            inp.reference_lines,
-            pp,
-            ctrl,
-            policy.to_global(snap.reshape(flat.shape), state),
-        )
+        return evaluate.select_candidate(out, feats, state, inp, pp, ctrl)
 
     def sdc_now(state):
         cur = jax.tree.map(lambda a: a[:, 0], state.current_sim_trajectory)

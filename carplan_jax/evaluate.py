@@ -35,6 +35,7 @@ from carplan_jax import (
     policy,
     postprocess,
     reference_lines,
+    types,
 )
 from carplan_jax import config as _config
 from waymax_lite import controller, datatypes, metrics, rollout, runner, simulator
@@ -93,6 +94,52 @@ def reference_lines_only(config: _config.ExperimentConfig):
     return lambda state: reference_lines.build_reference_lines(state, config.features)
 
 
+def select_candidate(
+    out: types.PlannerOutput,
+    feats: types.Features,
+    state: datatypes.SimulatorState,
+    inputs: ScenarioInputs,
+    post_process: postprocess.PostProcessConfig,
+    controller_config: controller.ControllerConfig = controller.ControllerConfig(),
+    previous: controller.Plan | None = None,
+    previous_age: jax.Array | int = 0,
+):
+    """The post-processed choice among one scenario's `R x K` candidates.
+
+    Candidates (and, with `post_process.snap_to_reference`, their snapped
+    proposals) go to the global frame and through `postprocess.select_plan`.
+    `inputs.road_edges` must be set.
+
+    Returns:
+      `select_plan`'s `(plan (T, 5) global, index into R*K, scores, terms)`.
+    """
+    r, k = out.logits.shape
+    flat = out.trajectories.reshape((r * k,) + out.trajectories.shape[-2:])
+    proposals = None
+    if post_process.snap_to_reference:
+        snap = jax.vmap(
+            jax.vmap(
+                lambda tr, pos, ok: postprocess.snap_to_reference(
+                    tr, pos, ok, post_process.snap_blend_s
+                ),
+                in_axes=(0, None, None),
+            )
+        )(out.trajectories, feats.ref_pos, feats.ref_valid)
+        proposals = policy.to_global(snap.reshape(flat.shape), state)
+    return postprocess.select_plan(
+        policy.to_global(flat, state),
+        out.logits.reshape(r * k),
+        state,
+        inputs.road_edges,
+        inputs.reference_lines,
+        post_process,
+        controller_config,
+        proposals,
+        previous=previous,
+        previous_age=previous_age,
+    )
+
+
 def carplan_actor(
     config: _config.ExperimentConfig,
     replan_every: int = 1,
@@ -134,28 +181,13 @@ def carplan_actor(
                     "post-processing needs ScenarioInputs.road_edges: build the "
                     "inputs with scenario_inputs(state, config, road_edges=True)"
                 )
-            flat = out.trajectories.reshape((r * k,) + out.trajectories.shape[-2:])
-            cands = policy.to_global(flat, state)  # (R*K, T, 5) global
-            proposals = None
-            if post_process.snap_to_reference:
-                snap = jax.vmap(
-                    jax.vmap(
-                        lambda tr, pos, ok: postprocess.snap_to_reference(
-                            tr, pos, ok, post_process.snap_blend_s
-                        ),
-                        in_axes=(0, None, None),
-                    )
-                )(out.trajectories, feats.ref_pos, feats.ref_valid)
-                proposals = policy.to_global(snap.reshape(flat.shape), state)
-            chosen_plan, best, final, terms = postprocess.select_plan(
-                cands,
-                out.logits.reshape(r * k),
+            chosen_plan, best, final, terms = select_candidate(
+                out,
+                feats,
                 state,
-                inputs.road_edges,
-                inputs.reference_lines,
+                inputs,
                 post_process,
                 controller_config,
-                proposals,
                 previous=None if previous is None else previous.plan,
                 previous_age=0 if previous is None else previous.age,
             )
