@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import shutil
 from typing import Any
 
 import jax
@@ -22,6 +23,7 @@ import orbax.checkpoint as ocp
 
 _POLICY_ITEM = "params"
 _POLICY_CONFIG = "config.json"
+_PREDICTOR_ITEM = "predictor"
 
 
 class CheckpointError(RuntimeError):
@@ -321,11 +323,14 @@ def wait(manager: ocp.CheckpointManager) -> None:
 def export_policy(
     params: Any, path: str | pathlib.Path, config: dict[str, Any] | None = None
 ) -> pathlib.Path:
-    """Writes the policy-only params (no DispHead) and the config for embedding.
+    """Writes the policy params (no DispHead) and the config for embedding.
 
     Args:
-      params: either the training params `{'policy': ..., 'disp_head': ...}`
-        (only `'policy'` is written) or the policy params themselves.
+      params: either the training params `{'policy': ..., 'disp_head': ...,
+        'predictor': ...}` (`'policy'` is written, and a non-empty
+        `'predictor'`, the auxiliary agent-prediction head, beside it, for the
+        post-processing's agent forecasts; see `load_predictor`) or the policy
+        params themselves.
       path: output directory (created; an existing export is replaced).
       config: JSON-serialisable experiment config saved as `config.json`.
 
@@ -338,9 +343,15 @@ def export_policy(
     path = pathlib.Path(path).absolute()
     policy = params["policy"] if _has_key(params, "policy") else params
     policy = jax.tree.map(np.asarray, policy)
+    predictor = params.get("predictor") if _has_key(params, "policy") else None
     path.mkdir(parents=True, exist_ok=True)
     with ocp.StandardCheckpointer() as ckptr:
         ckptr.save(path / _POLICY_ITEM, policy, force=True)
+        if predictor:
+            predictor = jax.tree.map(np.asarray, predictor)
+            ckptr.save(path / _PREDICTOR_ITEM, predictor, force=True)
+        elif jax.process_index() == 0 and (path / _PREDICTOR_ITEM).exists():
+            shutil.rmtree(path / _PREDICTOR_ITEM)  # a stale head of an older export
         ckptr.wait_until_finished()
     if jax.process_index() == 0:
         (path / _POLICY_CONFIG).write_text(json.dumps(config or {}, indent=2))
@@ -367,6 +378,17 @@ def load_policy(path: str | pathlib.Path) -> tuple[Any, dict[str, Any]]:
     config_file = path / _POLICY_CONFIG
     config = json.loads(config_file.read_text()) if config_file.exists() else {}
     return params, config
+
+
+def load_predictor(path: str | pathlib.Path) -> Any | None:
+    """The agent-prediction head's params of an `export_policy` directory, or
+    None when the export has none (a model trained without
+    `model.use_aux_prediction`, or an export written before heads were kept)."""
+    path = pathlib.Path(path).absolute() / _PREDICTOR_ITEM
+    if not path.exists():
+        return None
+    with ocp.StandardCheckpointer() as ckptr:
+        return ckptr.restore(path)
 
 
 def _has_key(tree: Any, key: str) -> bool:

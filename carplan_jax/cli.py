@@ -161,7 +161,8 @@ def run_eval(args: argparse.Namespace) -> int:
     from waymax_lite import distributed
 
     distributed.maybe_initialize_distributed()
-    params, config = evaluate.load_checkpoint(args.checkpoint)
+    loaded, config = evaluate.load_checkpoint(args.checkpoint, predictor=True)
+    params, predictor = evaluate.split_params(loaded)
     scenes = Scenes(args.data, args.num)
     if scenes.cached is not None and not scenes.cached:
         print(f"error: no scenarios in {args.data}", file=sys.stderr)
@@ -211,8 +212,17 @@ def run_eval(args: argparse.Namespace) -> int:
             name = "CarPLAN" if pp is None else "CarPLAN + post-processing"
             run = f"carplan{'' if pp is None else '_pp'}-{mode}"
             settings = {} if pp is None else {"post_process": dataclasses.asdict(pp)}
+            run_params = params
+            if pp is not None:
+                # The head forecasts the other agents when the export has one.
+                forecast = pp.agent_forecast
+                if predictor is None or forecast != "predicted":
+                    forecast = "constant_velocity"
+                settings["agent_forecast_used"] = forecast
+                if forecast == "predicted":
+                    run_params = {"policy": params, "predictor": predictor}
             res = evaluate.evaluate_carplan(
-                params,
+                run_params,
                 config,
                 scenes,
                 agents=mode,
@@ -231,7 +241,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 failed = np.flatnonzero((ep["OR"] > 0) | (ep["CR"] > 0))
                 picked = _Picked(scenes.pick(failed), len(res.scenario_ids))
                 fails = evaluate.failure_breakdown(
-                    params,
+                    run_params,
                     config,
                     picked,
                     res,

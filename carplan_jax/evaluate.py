@@ -103,12 +103,15 @@ def select_candidate(
     controller_config: controller.ControllerConfig = controller.ControllerConfig(),
     previous: controller.Plan | None = None,
     previous_age: jax.Array | int = 0,
+    agent_forecast: jax.Array | None = None,
 ):
     """The post-processed choice among one scenario's `R x K` candidates.
 
     Candidates (and, with `post_process.snap_to_reference`, their snapped
     proposals) go to the global frame and through `postprocess.select_plan`.
-    `inputs.road_edges` must be set.
+    `inputs.road_edges` must be set. `agent_forecast`: optional
+    `policy.forecast_agents` output `(N_a, T, 5)` (AV frame) for `feats`'
+    agents; without it the other objects move at constant velocity.
 
     Returns:
       `select_plan`'s `(plan (T, 5) global, index into R*K, scores, terms)`.
@@ -137,7 +140,19 @@ def select_candidate(
         proposals,
         previous=previous,
         previous_age=previous_age,
+        forecast=None
+        if agent_forecast is None
+        else (feats.agent_index, policy.to_global(agent_forecast, state)),
     )
+
+
+def split_params(params: Any) -> tuple[Any, Any | None]:
+    """`(policy_params, predictor_params | None)` of either the policy params or
+    `{'policy': ..., 'predictor': ...}` (the layout `load_checkpoint(...,
+    predictor=True)` returns and `carplan_actor` accepts)."""
+    if isinstance(params, dict) and "policy" in params:
+        return params["policy"], params.get("predictor") or None
+    return params, None
 
 
 def carplan_actor(
@@ -148,7 +163,10 @@ def carplan_actor(
 ):
     """CarPLAN as an SDC actor for `waymax_lite.rollout`.
 
-    Its params are `(policy_params, ScenarioInputs)`. The actor state records the
+    Its params are `(policy_params, ScenarioInputs)`; `policy_params` may be
+    `{'policy': ..., 'predictor': ...}` (`load_checkpoint(..., predictor=True)`),
+    and post-processing then forecasts the other agents with the prediction
+    head (`PostProcessConfig.agent_forecast`). The actor state records the
     last plan (global frame), the chosen expert ids of each MoE layer for the
     selected query, and the selected candidate's score.
 
@@ -162,13 +180,14 @@ def carplan_actor(
     def plan_fn(params, state, rng, previous=None):
         del rng
         policy_params, inputs = params
+        policy_params, predictor_params = split_params(policy_params)
         feats = features.build_features(
             state,
             inputs.reference_lines,
             config.features,
             map_polylines=inputs.map_polylines,
         )
-        out = policy.plan(policy_params, feats, config)
+        out, net_extras = policy.apply_net(policy_params, feats, config)
         r, k = out.logits.shape
         pp_extra = {}
         if post_process is None:
@@ -190,6 +209,12 @@ def carplan_actor(
                 controller_config,
                 previous=None if previous is None else previous.plan,
                 previous_age=0 if previous is None else previous.age,
+                agent_forecast=None
+                if predictor_params is None
+                or post_process.agent_forecast != "predicted"
+                else policy.forecast_agents(
+                    predictor_params, net_extras, feats, config
+                ),
             )
             fallback = policy.to_global(out.ref_free, state)
             glob = jnp.where(out.has_reference, chosen_plan, fallback)
@@ -235,11 +260,15 @@ def carplan_actor(
     )
 
 
-def load_checkpoint(path: str | pathlib.Path) -> tuple[Any, _config.ExperimentConfig]:
+def load_checkpoint(
+    path: str | pathlib.Path, predictor: bool = False
+) -> tuple[Any, _config.ExperimentConfig]:
     """Loads policy params and config from a policy export or a training workdir.
 
     Accepts `runs/x/policy` (an `export_policy` directory) or `runs/x` (uses its
-    `policy/` export).
+    `policy/` export). With `predictor`, returns `{'policy': ...,
+    'predictor': ... | None}` (the prediction head, None when the export has
+    none), which `carplan_actor` / `evaluate_carplan` accept.
     """
     path = pathlib.Path(path)
     if not path.exists():
@@ -247,6 +276,8 @@ def load_checkpoint(path: str | pathlib.Path) -> tuple[Any, _config.ExperimentCo
     if (path / "policy").is_dir():
         path = path / "policy"
     params, cfg_dict = checkpointing.load_policy(path)
+    if predictor:
+        params = {"policy": params, "predictor": checkpointing.load_predictor(path)}
     return params, config_from_dict(cfg_dict)
 
 

@@ -4,6 +4,8 @@
   out = plan(params, features, config)            # PlannerOutput (pytree struct)
   traj = select(out)                              # (..., T, 5) x, y, yaw, vx, vy
   traj = policy(params, state, reference_lines, config)  # state -> AV-frame plan
+  out, extras = apply_net(params, features, config)     # + encoder tokens
+  agents = forecast_agents(predictor_params, extras, features, config)
 
 All work under `jax.jit`, `jax.vmap`, `jax.grad` and inside `lax.scan`; `config`
 is a frozen (hashable) dataclass, so close over it or mark it static. `features`
@@ -127,6 +129,35 @@ def plan(
 ) -> types.PlannerOutput:
     """Candidate plans and scores (inference mode) for features `(...)`."""
     return apply_net(params, features, config)[0]
+
+
+def forecast_agents(
+    predictor_params: Params,
+    extras: types.TrainExtras,
+    features: types.Features,
+    config: ExperimentConfig | ModelConfig,
+) -> jax.Array:
+    """The auxiliary head's forecast of the feature agents (PLUTO's prediction).
+
+    Args:
+      predictor_params: `init_train(...)['predictor']` (exported beside the
+        policy, `checkpointing.load_predictor`).
+      extras: `apply_net`'s second output (its encoder tokens), dims `(...)`.
+      features: the features it ran on, dims `(...)`.
+
+    Returns:
+      `(..., N_a, T, 5)` (x, y, yaw, vel_x, vel_y) of each agent slot at steps
+      t + 1 .. t + T, AV frame (padding slots hold garbage; see
+      `features.agent_index`).
+    """
+    cfg = _model_config(config)
+    n_a = features.agent_pos.shape[-3]
+    raw = _disp_head.AgentPredictor(cfg.dim, cfg.num_future).apply(
+        {"params": predictor_params}, extras.scene[..., 1 : 1 + n_a, :]
+    )  # (..., N_a, T, 6) offsets from each agent's current position
+    xy = raw[..., :2] + features.agent_pos[..., -1, None, :]
+    yaw = jnp.arctan2(raw[..., 3], raw[..., 2])
+    return jnp.concatenate([xy, yaw[..., None], raw[..., 4:6]], -1)
 
 
 def select(output: types.PlannerOutput) -> jax.Array:

@@ -5,9 +5,10 @@ dispose. For the `top_n` candidates by learned score and their proposals (the
 speed profile laid on the reference line, `snap_to_reference`; the path driven
 up to 1.2x faster, `speed_up`), each plan is
 forward-simulated for `horizon` steps with the closed-loop controller
-(`waymax_lite.controller.track`) and the bicycle model, against the other objects
-projected at constant velocity from their current state (the policy export does
-not carry the training-only prediction head). Each rollout is scored with the
+(`waymax_lite.controller.track`) and the bicycle model, against the other objects'
+futures from the model's auxiliary prediction head (PLUTO's; exported beside
+the policy) where it sees them, constant velocity elsewhere or without a head
+(`object_tracks`). Each rollout is scored with the
 kernels of nuPlan's closed-loop score (`waymax_lite.nuplan`):
 
   rule = NAC * DAC * (w_p progress + w_t TTC + w_c comfort) / (w_p + w_t + w_c)
@@ -37,6 +38,8 @@ import jax
 import jax.numpy as jnp
 
 from waymax_lite import controller, datatypes, geometry, nuplan
+
+FORECASTS = ("predicted", "constant_velocity")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,6 +95,19 @@ class PostProcessConfig:
         instead of 6 x 2); 1.4: 95.2.
       speed_ramp_s: [s] the time over which a speed proposal's rate ramps from
         1 to f (it starts at the candidate's own speed).
+      agent_forecast: how the other objects move in the simulated horizon:
+        'predicted' follows the model's auxiliary prediction head
+        (`policy.forecast_agents`) for the agents the model sees, and constant
+        velocity for the rest; 'constant_velocity' projects every object at
+        its current velocity. 'predicted' falls back to constant velocity when
+        the checkpoint has no prediction head (`checkpointing.load_predictor`
+        returns None). On 64 synthetic-dev scenes the head's position error is
+        0.94 m median at 4 s against 1.44 m for constant velocity (1.74 /
+        4.41 m for moving agents).
+      forecast_blend_s: [s] a predicted track fades in from constant velocity
+        over this time (smoothstep), since the latter is the closer one over
+        the first second (mean error 0.26 m against 0.36 m at 1 s; blended
+        over 2 s: 0.24 m at 1 s, 1.27 m at 3 s, as the head alone).
     """
 
     top_n: int = 4
@@ -114,12 +130,19 @@ class PostProcessConfig:
     max_plan_accel: float | None = None
     speed_factors: tuple[float, ...] = (1.2,)
     speed_ramp_s: float = 2.0
+    agent_forecast: str = "predicted"
+    forecast_blend_s: float = 2.0
 
     def __post_init__(self):
         if min(self.top_n, self.check_every, self.slow_check_every) < 1 or (
             self.horizon < 2
         ):
             raise ValueError("PostProcessConfig needs top_n >= 1, horizon >= 2")
+        if self.agent_forecast not in FORECASTS:
+            raise ValueError(
+                f"PostProcessConfig.agent_forecast must be one of {FORECASTS}, "
+                f"got {self.agent_forecast!r}"
+            )
 
 
 def snap_to_reference(
@@ -358,9 +381,60 @@ def local_road_edges(
     return jax.tree.map(lambda a: a[slots], road_edges)
 
 
-def _nearest_objects(state: datatypes.SimulatorState, num: int):
-    """Boxes `(M, 5)`, velocities `(M, 2)`, valid `(M,)`, types `(M,)` of the
-    `num` valid objects nearest to the SDC at the current step."""
+def object_tracks(
+    state: datatypes.SimulatorState,
+    horizon: int,
+    forecast: tuple[jax.Array, jax.Array] | None = None,
+    blend_s: float = 2.0,
+) -> tuple[jax.Array, jax.Array]:
+    """Every object's boxes and velocities over the next `horizon` steps.
+
+    Objects move at their current velocity and heading; with `forecast`, the
+    objects it covers follow it instead, faded in from the constant-velocity
+    track over `blend_s` (smoothstep), heading and velocity switching at the
+    blend's midpoint.
+
+    Args:
+      state: the current simulator state (`O` objects).
+      forecast: `(index (N_a,), trajectory (N_a, >=horizon, 5))`: the object
+        index of each forecast (-1 = none) and its global-frame (x, y, yaw,
+        vel_x, vel_y) at steps t + 1 ...
+
+    Returns:
+      `(boxes (O, horizon, 5), velocities (O, horizon, 2))`: step h is time
+      t + (h + 1) dt.
+    """
+    cur = jax.tree.map(lambda a: a[:, 0], state.current_sim_trajectory)
+    box, vel = cur.box5, cur.vel_xy  # (O, 5), (O, 2)
+    tau = datatypes.DT * jnp.arange(1, horizon + 1, dtype=jnp.float32)  # (H,)
+    xy = box[:, None, :2] + vel[:, None] * tau[None, :, None]
+    yaw = jnp.broadcast_to(box[:, None, 4], xy.shape[:2])
+    vel_t = jnp.broadcast_to(vel[:, None], xy.shape)
+    if forecast is not None:
+        index, traj = forecast
+        traj = traj[:, :horizon]
+        rows = jnp.where(index >= 0, index, box.shape[0])  # out of range: dropped
+        w = jnp.clip(tau / max(blend_s, 1e-6), 0.0, 1.0)
+        w = (w * w * (3.0 - 2.0 * w))[None, :, None]
+        blended = xy[jnp.clip(rows, 0, box.shape[0] - 1)] * (1 - w) + traj[..., :2] * w
+        late = w[..., 0] >= 0.5
+        src_yaw = yaw[jnp.clip(rows, 0, box.shape[0] - 1)]
+        src_vel = vel_t[jnp.clip(rows, 0, box.shape[0] - 1)]
+        xy = xy.at[rows].set(blended, mode="drop")
+        yaw = yaw.at[rows].set(jnp.where(late, traj[..., 2], src_yaw), mode="drop")
+        vel_t = vel_t.at[rows].set(
+            jnp.where(late[..., None], traj[..., 3:5], src_vel), mode="drop"
+        )
+    size = jnp.broadcast_to(box[:, None, 2:4], xy.shape)
+    return jnp.concatenate([xy, size, yaw[..., None]], -1), vel_t
+
+
+def _nearest_objects(
+    state: datatypes.SimulatorState, num: int, tracks: tuple[jax.Array, jax.Array]
+):
+    """Tracks `(M, H, 5)`, velocities `(M, H, 2)`, valid `(M,)`, types `(M,)`
+    of the `num` valid objects nearest to the SDC at the current step
+    (`tracks` from `object_tracks`)."""
     cur = jax.tree.map(lambda a: a[:, 0], state.current_sim_trajectory)
     sdc = state.object_metadata.sdc_index
     d2 = jnp.sum((cur.xy - cur.xy[sdc]) ** 2, -1)
@@ -368,8 +442,8 @@ def _nearest_objects(state: datatypes.SimulatorState, num: int):
     num = min(num, cur.x.shape[0])
     _, idx = jax.lax.top_k(-jnp.where(ok, d2, jnp.inf), num)
     return (
-        cur.box5[idx],
-        cur.vel_xy[idx],
+        tracks[0][idx],
+        tracks[1][idx],
         ok[idx],
         state.object_metadata.object_types[idx],
     )
@@ -390,7 +464,8 @@ def score_rollouts(
 
     Args:
       poses: `(N, H, 3)`; speeds: `(N, H)`; size: `(2,)` SDC length, width;
-      z: `()` SDC height; objects: `_nearest_objects` output; road_edges: `(R,)`
+      z: `()` SDC height; objects: `_nearest_objects` output (tracks over at
+        least `H` steps); road_edges: `(R,)`
       (e.g. `metrics.prefilter_road_edges`); route_xy `(Q, 2)`, route_valid `(Q,)`:
       the route line (all invalid: none).
 
@@ -399,20 +474,15 @@ def score_rollouts(
     """
     n, h = speeds.shape
     dt = datatypes.DT
-    box, vel, valid, types = objects
+    track, track_vel, valid, types = objects
     steps = jnp.arange(config.check_every - 1, h, config.check_every)  # (C,)
     slow = jnp.arange(config.slow_check_every - 1, h, config.slow_check_every)
     road_edges = local_road_edges(road_edges, poses, config.num_edge_pairs)
 
-    def project(at):  # objects at constant velocity after steps `at` -> (len, M, 5)
-        shift = vel[None] * ((at + 1).astype(jnp.float32) * dt)[:, None, None]
-        return box[None] + jnp.concatenate(
-            [shift, jnp.zeros(shift.shape[:2] + (3,))], -1
-        )
-
-    obj_t = project(steps)
-    obj_slow = project(slow)
-    obj_speed = jnp.linalg.norm(vel, axis=-1)  # (M,)
+    obj_t = jnp.swapaxes(track[:, steps], 0, 1)  # (C, M, 5)
+    obj_slow = jnp.swapaxes(track[:, slow], 0, 1)  # (C', M, 5)
+    vel_slow = jnp.swapaxes(track_vel[:, slow], 0, 1)  # (C', M, 2)
+    obj_speed = jnp.linalg.norm(track_vel[:, steps], axis=-1)  # (M, C)
 
     def ego_boxes(p):  # (H, 3) -> (H, 5)
         return jnp.concatenate(
@@ -428,8 +498,8 @@ def score_rollouts(
             ev,
             jnp.ones((len(steps),), bool),
             jnp.swapaxes(obj_t, 0, 1),
-            jnp.broadcast_to(obj_speed[:, None], (box.shape[0], len(steps))),
-            jnp.broadcast_to(valid[:, None], (box.shape[0], len(steps))),
+            obj_speed,
+            jnp.broadcast_to(valid[:, None], obj_speed.shape),
             lateral,
         )
         nac = nuplan.no_at_fault_collisions(fault, types)
@@ -438,10 +508,10 @@ def score_rollouts(
         dac = (jnp.max(road) <= config.drivable_margin).astype(jnp.float32)
         ego_vel = sv[:, None] * jnp.stack([jnp.cos(sb[:, 4]), jnp.sin(sb[:, 4])], -1)
         ttc = jax.vmap(
-            lambda b, u, ob: nuplan.min_ttc(
-                b, u, ob, vel, valid, config.ttc_horizon_s, dt
+            lambda b, u, ob, ov: nuplan.min_ttc(
+                b, u, ob, ov, valid, config.ttc_horizon_s, dt
             )
-        )(sb, ego_vel, obj_slow)
+        )(sb, ego_vel, obj_slow, vel_slow)
         moving = sv >= 0.05
         ttc_ok = jnp.all((ttc >= config.ttc_threshold_s) | ~moving)
         comfort = nuplan.comfort_ok(p[:, 0], p[:, 1], p[:, 2], jnp.ones((h,), bool))
@@ -487,6 +557,7 @@ def select_plan(
     proposals: jax.Array | None = None,
     previous: controller.Plan | None = None,
     previous_age: jax.Array | int = 0,
+    forecast: tuple[jax.Array, jax.Array] | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
     """Picks a plan by rules + learned score (one unbatched scenario).
 
@@ -503,6 +574,10 @@ def select_plan(
       previous: the plan being tracked, made `previous_age` steps ago; with
         `config.consistency_weight > 0` candidates close to it score higher
         (`consistency`, reported in `terms`).
+      forecast: `(object index (N_a,), global trajectory (N_a, T, 5))` of the
+        agents the model forecasts (`object_tracks`); used when
+        `config.agent_forecast == 'predicted'`, else (or when None) every
+        object moves at constant velocity.
 
     Returns:
       `(plan (T, 5), index (), final scores (N x blocks,), terms)`: the chosen
@@ -550,7 +625,16 @@ def select_plan(
         speeds,
         jnp.stack([cur.length[sdc], cur.width[sdc]]),
         cur.z[sdc],
-        _nearest_objects(state, config.num_agents),
+        _nearest_objects(
+            state,
+            config.num_agents,
+            object_tracks(
+                state,
+                horizon,
+                forecast if config.agent_forecast == "predicted" else None,
+                config.forecast_blend_s,
+            ),
+        ),
         road_edges,
         route_xy,
         route_valid,

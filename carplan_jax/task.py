@@ -185,5 +185,9 @@ def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
         eval_fn=lambda params, batch: open_loop_metrics(params, batch, config),
         train_batches=run_data.train_batches,
         eval_batches=run_data.eval_batches,
-        export_params=lambda params: params["policy"],
+        # The prediction head rides along for the post-processing forecasts.
+        export_params=lambda params: {
+            "policy": params["policy"],
+            "predictor": params["predictor"],
+        },
     )

@@ -136,6 +136,20 @@ def test_export_writes_policy_only(tmp_path):
     _assert_tree_equal(params2, params)
 
 
+def test_export_keeps_the_prediction_head_beside_the_policy(tmp_path):
+    state, _ = _state()
+    params = dict(state.params)
+    params["predictor"] = {"mlp": {"kernel": jnp.arange(6.0).reshape(2, 3)}}
+    out = checkpointing.export_policy(params, tmp_path / "export", {})
+    policy_params, _ = checkpointing.load_policy(out)
+    _assert_tree_equal(policy_params, state.params["policy"])
+    _assert_tree_equal(checkpointing.load_predictor(out), params["predictor"])
+    # A later export without a head (an empty one, as training writes when the
+    # head is off) removes the stale one instead of pairing it with new params.
+    checkpointing.export_policy({**params, "predictor": {}}, out, {})
+    assert checkpointing.load_predictor(out) is None
+
+
 def test_load_policy_rejects_other_directories(tmp_path):
     with pytest.raises(checkpointing.CheckpointError, match="not a policy export"):
         checkpointing.load_policy(tmp_path)

@@ -167,6 +167,28 @@ def test_post_processing_runs_inside_the_closed_loop():
     assert np.all((extra["pp_rule"] >= 0.0) & (extra["pp_rule"] <= 1.0))
     scored = (2 + len(pp.speed_factors)) * pp.top_n  # candidates, snapped, sped up
     assert np.all(extra["pp_num_safe"] <= scored)
+    # With the prediction head beside the policy params the other agents follow
+    # its forecast: the same rollout runs, and the choice can only change.
+    full = jax.tree.map(
+        jnp.asarray, policy.init_train(jax.random.key(0), TINY)
+    )  # same key: the same policy params as _params()
+    with_head = {"policy": full["policy"], "predictor": full["predictor"]}
+    fc = jax.jit(lambda s, p: rollout.rollout(s, actor, cfg, p))(
+        scenes[0], (with_head, inputs)
+    )
+    fc_extra = jax.device_get(fc.actor_states.extra)
+    assert np.all((fc_extra["pp_rule"] >= 0.0) & (fc_extra["pp_rule"] <= 1.0))
+    # agent_forecast='constant_velocity' ignores the head: bit-equal to no head.
+    cv_actor = evaluate.carplan_actor(
+        TINY, post_process=dataclasses.replace(pp, agent_forecast="constant_velocity")
+    )
+    cv = jax.jit(lambda s, p: rollout.rollout(s, cv_actor, cfg, p))(
+        scenes[0], (with_head, inputs)
+    )
+    np.testing.assert_array_equal(
+        np.asarray(cv.final_state.sim_trajectory.x),
+        np.asarray(out.final_state.sim_trajectory.x),
+    )
     # Without road edges in the inputs, the post-processing actor cannot run.
     with pytest.raises(ValueError, match="road_edges=True"):
         plain = evaluate.scenario_inputs(scenes[0], TINY)

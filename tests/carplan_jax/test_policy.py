@@ -97,3 +97,38 @@ def test_gradient_steps_reduce_loss(tiny_params, tiny_item, tiny_cfg):
     for key in ("reg", "cls", "ref_free", "disp", "bal", "pred", "plan_ade"):
         assert np.isfinite(float(m[key]))
     assert float(m["disp"]) > 0 and float(m["bal"]) > 0
+
+
+def test_forecast_agents_is_the_prediction_head_in_the_av_frame(
+    tiny_params, tiny_cfg, scene, scene_lines
+):
+    from carplan_jax import features as F
+
+    st = scene.replace(sim_trajectory=scene.log_trajectory, timestep=jnp.asarray(10))
+    feats = F.build_features(st, scene_lines, tiny_cfg.features)
+
+    @jax.jit
+    def go(pred_params, f):
+        _, extras = P.apply_net(tiny_params["policy"], f, tiny_cfg)
+        return P.forecast_agents(pred_params, extras, f, tiny_cfg)
+
+    out = go(tiny_params["predictor"], feats)
+    n_a = feats.agent_pos.shape[0]
+    assert out.shape == (n_a, tiny_cfg.model.num_future, 5)
+    # A head that predicts no motion, heading +x and no velocity leaves every
+    # agent at its current position (offsets are from it).
+    zero = jax.tree.map(jnp.zeros_like, tiny_params["predictor"])
+    bias = zero["mlp"]
+    last = sorted(k for k in bias if k.startswith("Dense") or k.startswith("out"))[-1]
+    b = np.zeros(bias[last]["bias"].shape, np.float32).reshape(-1, 6)
+    b[:, 2] = 1.0  # cos = 1, sin = 0
+    bias[last]["bias"] = jnp.asarray(b.reshape(-1))
+    still = go(zero, feats)
+    np.testing.assert_allclose(
+        still[..., :2],
+        np.broadcast_to(feats.agent_pos[:, -1, None], still[..., :2].shape),
+    )
+    np.testing.assert_allclose(still[..., 2:], 0.0)
+    # Batched leading dims are accepted.
+    two = jax.tree.map(lambda x: jnp.stack([x, x]), feats)
+    np.testing.assert_allclose(go(tiny_params["predictor"], two)[1], out, atol=1e-5)

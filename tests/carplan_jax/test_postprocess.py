@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import sys
 
@@ -314,3 +315,95 @@ def test_speed_proposal_wins_when_safe_and_never_when_it_crashes():
     )
     assert terms["nac"][2] == 0.0 and terms["nac"][0] == 1.0
     assert int(np.argmax(final)) == 0
+
+
+def _moving_forecast(x0, speed, y=0.0):
+    # Object track along +x from (x0, y) at `speed`, steps t + 1 .. t + H.
+    return _traj(x0 + speed * STEP, y)
+
+
+def test_object_tracks_follow_constant_velocity_and_blend_into_forecasts():
+    state = _state(speeds=(10.0, 0.0, 5.0), starts=(0.0, 35.0, 20.0), lanes=(0, 0, 3.5))
+    cur = jax.tree.map(lambda a: np.asarray(a[:, 0]), state.current_sim_trajectory)
+    boxes, vel = postprocess.object_tracks(state, 40)
+    assert boxes.shape == (cur.x.shape[0], 40, 5) and vel.shape == (
+        cur.x.shape[0],
+        40,
+        2,
+    )
+    tau = STEP[:40]
+    np.testing.assert_allclose(boxes[2, :, 0], cur.x[2] + 5.0 * tau, atol=1e-4)
+    np.testing.assert_allclose(boxes[2, :, 1], cur.y[2], atol=1e-5)
+    np.testing.assert_allclose(
+        boxes[2, :, 2:4], np.broadcast_to(cur.box5[2, 2:4], (40, 2))
+    )
+    # Object 1 (stopped) forecast to drive off at 10 m/s; slot 1 is padding
+    # (index -1) and must be ignored whatever it holds.
+    fc = np.stack([_moving_forecast(35.0, 10.0), _moving_forecast(X0, 10.0)])
+    b2, v2 = postprocess.object_tracks(
+        state, 40, (jnp.asarray([1, -1]), jnp.asarray(fc)), blend_s=2.0
+    )
+    np.testing.assert_allclose(b2[1, 0, 0], 35.0, atol=0.05)  # starts on its CV track
+    np.testing.assert_allclose(b2[1, 19:, 0], fc[0, 19:40, 0], atol=1e-4)  # from 2 s on
+    assert np.all(np.diff(np.asarray(b2[1, :, 0])) >= 0)
+    np.testing.assert_allclose(v2[1, -1], [10.0, 0.0], atol=1e-4)
+    for obj in (0, 2):  # untouched: the SDC and the object without a forecast
+        np.testing.assert_array_equal(b2[obj], boxes[obj])
+        np.testing.assert_array_equal(v2[obj], vel[obj])
+
+
+def test_forecast_removes_a_phantom_collision_and_catches_a_braking_lead():
+    # A car stopped 25 m ahead that the model forecasts to drive off at 10 m/s:
+    # under constant velocity straight on hits it (test above); with the
+    # forecast it is safe, so the learned favourite is kept.
+    state = _state(speeds=(10.0, 0.0), starts=(0.0, 35.0), lanes=(0.0, 0.0))
+    config = postprocess.PostProcessConfig(speed_factors=())
+    edges = metrics.prefilter_road_edges(state)
+    cands = jnp.asarray(np.stack([STRAIGHT, STOP]))
+    logits = jnp.asarray([5.0, 0.0])
+
+    def pick(fc, cfg):
+        return jax.jit(
+            lambda f: postprocess.select_plan(
+                cands, logits, state, edges, _route(), cfg, forecast=f
+            )
+        )(fc)
+
+    drive_off = (jnp.asarray([1]), jnp.asarray(_moving_forecast(35.0, 10.0)[None]))
+    _, idx, _, terms = pick(drive_off, config)
+    assert int(idx) == 0
+    np.testing.assert_array_equal(terms["nac"], [1.0, 1.0])
+    # The same forecast is ignored under agent_forecast='constant_velocity'.
+    cv = dataclasses.replace(config, agent_forecast="constant_velocity")
+    _, idx, _, terms = pick(drive_off, cv)
+    assert int(idx) == 1
+    np.testing.assert_array_equal(terms["nac"], [0.0, 1.0])
+    # A lead car at the SDC's speed 15 m ahead, forecast to brake to a stop in
+    # 2 s: constant velocity sees no conflict, the forecast vetoes straight on.
+    lead = _state(speeds=(10.0, 10.0), starts=(0.0, 15.0), lanes=(0.0, 0.0))
+    brake = (
+        jnp.asarray([1]),
+        jnp.asarray(_traj(25.0 + 10.0 * T_STOP - 2.5 * T_STOP**2, 0.0)[None]),
+    )
+    edges = metrics.prefilter_road_edges(lead)
+    run = jax.jit(
+        lambda f, s: postprocess.select_plan(
+            cands, logits, s, edges, _route(), config, forecast=f
+        )
+    )
+    assert float(run(brake, lead)[3]["nac"][0]) == 0.0
+    assert (
+        float(
+            jax.jit(
+                lambda s: postprocess.select_plan(
+                    cands, logits, s, edges, _route(), config
+                )
+            )(lead)[3]["nac"][0]
+        )
+        == 1.0
+    )
+
+
+def test_unknown_agent_forecast_is_rejected():
+    with pytest.raises(ValueError, match="agent_forecast"):
+        postprocess.PostProcessConfig(agent_forecast="oracle")
