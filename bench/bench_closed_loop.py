@@ -11,7 +11,9 @@ XLA's memory estimate and the process peak RSS, for each config and batch size.
 
 With `--post-process`, every (config, batch) is also run with the hybrid
 post-processing (`postprocess.PostProcessConfig()`), and the row reports
-`post_process_cost`: its rollout time over the plain policy's, same run.
+`post_process_cost`: its rollout time over the plain policy's, same run. The
+post-processing forecasts the other agents with the prediction head (as `carplan
+eval` does with an export that carries one) when the config trains it.
 """
 
 from __future__ import annotations
@@ -39,7 +41,11 @@ from waymax_lite import rollout, synthetic  # noqa: E402
 
 def bench(cfg_name, batch, scenes, inputs, repeats, agents, post_process=None):
     cfg = _config.load_config(cfg_name)
-    params = policy.init(jax.random.key(0), cfg)
+    full = policy.init_train(jax.random.key(0), cfg)
+    params = full["policy"]
+    if post_process is not None and post_process.agent_forecast == "predicted":
+        if full["predictor"]:  # the forecasts' cost is part of the post-processing's
+            params = {"policy": full["policy"], "predictor": full["predictor"]}
     actor = evaluate.carplan_actor(cfg, replan_every=1, post_process=post_process)
     rcfg = rollout.RolloutConfig(agents=agents)
     fn = rollout.make_batched_rollout(actor, rcfg, params_in_axes=(None, 0))
@@ -64,6 +70,9 @@ def bench(cfg_name, batch, scenes, inputs, repeats, agents, post_process=None):
         "batch": batch,
         "agents": agents,
         "post_process": post_process is not None,
+        "agent_forecast": None
+        if post_process is None
+        else ("predicted" if "predictor" in params else "constant_velocity"),
         "compile_s": round(compile_s, 2),
         "rollout_s_median": round(med, 3),
         "scenario_steps_per_s": round(steps / med, 1),

@@ -19,7 +19,8 @@ kernels of nuPlan's closed-loop score (`waymax_lite.nuplan`):
 * DAC: 0 if a corner goes more than `drivable_margin` beyond a road edge;
 * progress: distance gained along the route line (the on-route reference line;
   the travelled distance when there is none), over the best candidate's;
-* TTC: 0 if a constant-velocity projection collides within `ttc_threshold_s`;
+* TTC: 0 if a constant-velocity projection (nuPlan's, from each object's state
+  on its track at the checked step) collides within `ttc_threshold_s`;
 * comfort: nuPlan's bounds on the simulated poses.
 
 The selected plan maximises `rule + learned_weight * softmax(logits) +
@@ -92,7 +93,9 @@ class PostProcessConfig:
         episode below 95 % of the log's progress as a partial miss). () = off.
         (1.2,) with top_n 4 was chosen on 128 synthetic-dev scenes: AR[95:75]
         93.6 -> 95.5 at the same CR, with as many rollouts as before (4 x 3
-        instead of 6 x 2); 1.4: 95.2.
+        instead of 6 x 2); 1.4: 95.2. Still chosen for the shipped 8,000-step
+        checkpoint (512 dev scenes, predicted forecasts): off, AR 95.78 ->
+        93.63 at the same CR.
       speed_ramp_s: [s] the time over which a speed proposal's rate ramps from
         1 to f (it starts at the candidate's own speed).
       agent_forecast: how the other objects move in the simulated horizon:
@@ -103,7 +106,9 @@ class PostProcessConfig:
         the checkpoint has no prediction head (`checkpointing.load_predictor`
         returns None). On 64 synthetic-dev scenes the head's position error is
         0.94 m median at 4 s against 1.44 m for constant velocity (1.74 /
-        4.41 m for moving agents).
+        4.41 m for moving agents); with the shipped `cpu` checkpoint on 512
+        synthetic-dev scenes (reactive) 'predicted' scores AR[95:75] 95.78,
+        CR 0.78 %, CLS 92.97 against 95.23, 0.98 %, 92.74.
       forecast_blend_s: [s] a predicted track fades in from constant velocity
         over this time (smoothstep), since the latter is the closer one over
         the first second (mean error 0.26 m against 0.36 m at 1 s; blended
