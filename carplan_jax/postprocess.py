@@ -98,6 +98,15 @@ class PostProcessConfig:
         93.63 at the same CR.
       speed_ramp_s: [s] the time over which a speed proposal's rate ramps from
         1 to f (it starts at the candidate's own speed).
+      speed_progress_cap: the best progress that normalises the progress term
+        is the learned candidates' (and their snapped proposals'), so a speed
+        proposal scores at most as much progress as the furthest of them, and
+        it ranks just below its own candidate on a tie: it can lift a cautious
+        candidate up to what another learned candidate already reaches, but
+        never push the car past all of them. Without it the speed-up of the
+        top candidate has the same learned score and more progress, so it wins
+        whenever it is safe and the car drives faster than every learned
+        candidate, also where the expert waits.
       agent_forecast: how the other objects move in the simulated horizon:
         'predicted' follows the model's auxiliary prediction head
         (`policy.forecast_agents`) for the agents the model sees, and constant
@@ -135,6 +144,7 @@ class PostProcessConfig:
     max_plan_accel: float | None = None
     speed_factors: tuple[float, ...] = (1.2,)
     speed_ramp_s: float = 2.0
+    speed_progress_cap: bool = False
     agent_forecast: str = "predicted"
     forecast_blend_s: float = 2.0
 
@@ -464,6 +474,7 @@ def score_rollouts(
     route_xy: jax.Array,
     route_valid: jax.Array,
     config: PostProcessConfig,
+    progress_reference: jax.Array | None = None,
 ) -> dict[str, jax.Array]:
     """Rule terms of N simulated candidates.
 
@@ -472,7 +483,9 @@ def score_rollouts(
       z: `()` SDC height; objects: `_nearest_objects` output (tracks over at
         least `H` steps); road_edges: `(R,)`
       (e.g. `metrics.prefilter_road_edges`); route_xy `(Q, 2)`, route_valid `(Q,)`:
-      the route line (all invalid: none).
+      the route line (all invalid: none); progress_reference: optional `(N,)`
+      bool, the rows whose best progress normalises everyone's (the rest are
+      clipped at it); default all.
 
     Returns:
       `{nac, dac, progress, ttc, comfort, rule}`, each `(N,)`.
@@ -533,7 +546,10 @@ def score_rollouts(
     along = s[1:] - s[0]
     travelled = jnp.sum(jnp.linalg.norm(jnp.diff(poses[..., :2], axis=1), axis=-1), -1)
     gain = jnp.where(has_route, along, travelled)
-    best = jnp.max(gain)
+    if progress_reference is None:
+        best = jnp.max(gain)
+    else:
+        best = jnp.max(jnp.where(progress_reference, gain, -jnp.inf))
     progress = jnp.where(
         best > config.min_progress_m,
         jnp.clip(gain / jnp.maximum(best, 1e-6), 0.0, 1.0),
@@ -607,6 +623,9 @@ def select_plan(
                 cand
             )
         )
+    is_learned = jnp.repeat(
+        jnp.arange(len(blocks)) < len(blocks) - len(config.speed_factors), num
+    )  # (N x blocks,) the candidates and their snapped proposals
     cand = jnp.concatenate(blocks, 0)
     probs = jnp.tile(probs, len(blocks))
     top_logits = jnp.tile(top_logits, len(blocks))
@@ -644,8 +663,11 @@ def select_plan(
         route_xy,
         route_valid,
         config,
+        is_learned if config.speed_progress_cap else None,
     )
     final = terms["rule"] + config.learned_weight * probs
+    if config.speed_progress_cap:
+        final = final - 1e-3 * (~is_learned)  # ties go to the learned candidate
     if previous is not None and config.consistency_weight > 0:
         terms["consistency"] = consistency(
             cand,

@@ -407,3 +407,22 @@ def test_forecast_removes_a_phantom_collision_and_catches_a_braking_lead():
 def test_unknown_agent_forecast_is_rejected():
     with pytest.raises(ValueError, match="agent_forecast"):
         postprocess.PostProcessConfig(agent_forecast="oracle")
+
+
+def test_speed_progress_cap_never_outruns_the_learned_candidates():
+    # The cautious candidate of the test above, alone with a stop: its 1.5x
+    # speed-up goes furthest, but with the cap its progress is clipped at the
+    # cautious candidate's own, and the tie goes to the learned candidate.
+    slow_x = X0 + 10.0 * T_STOP - 1.0 * T_STOP**2 + 6.0 * (STEP - T_STOP)
+    slow = _traj(slow_x, 0.0)
+    empty = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    kw = dict(top_n=2, speed_factors=(1.5,), speed_progress_cap=True)
+    idx, final, terms = _pick(empty, [slow, STOP], [3.0, 0.0], **kw)
+    assert idx == 0 and int(np.argmax(final)) == 0
+    np.testing.assert_allclose(terms["progress"][[0, 2]], 1.0)
+    # A faster learned candidate (straight on at 10 m/s, low learned score)
+    # sets the reference: the cautious candidate's speed-up may now catch up
+    # with it, and wins over its own slow version.
+    idx, final, terms = _pick(empty, [slow, STRAIGHT], [3.0, 0.0], **kw)
+    assert terms["progress"][0] < 0.95 and terms["progress"][2] > terms["progress"][0]
+    assert idx == 0 and int(np.argmax(final)) == 2
