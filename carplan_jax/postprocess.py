@@ -106,7 +106,9 @@ class PostProcessConfig:
         never push the car past all of them. Without it the speed-up of the
         top candidate has the same learned score and more progress, so it wins
         whenever it is safe and the car drives faster than every learned
-        candidate, also where the expert waits.
+        candidate, also where the expert waits. On all 1,000 synthetic-dev
+        scenes with the shipped checkpoint the cap leaves CR at 1.1 % and
+        costs AR[95:75] (95.08 -> 94.82) for CLS (92.84 -> 93.39), so it is off.
       agent_forecast: how the other objects move in the simulated horizon:
         'predicted' follows the model's auxiliary prediction head
         (`policy.forecast_agents`) for the agents the model sees, and constant
@@ -117,7 +119,8 @@ class PostProcessConfig:
         0.94 m median at 4 s against 1.44 m for constant velocity (1.74 /
         4.41 m for moving agents); with the shipped `cpu` checkpoint on 512
         synthetic-dev scenes (reactive) 'predicted' scores AR[95:75] 95.78,
-        CR 0.78 %, CLS 92.97 against 95.23, 0.98 %, 92.74.
+        CR 0.78 %, CLS 92.97 against 95.23, 0.98 %, 92.74 (all 1,000 dev
+        scenes with 'predicted': 95.08, 1.1 %, 92.84).
       forecast_blend_s: [s] a predicted track fades in from constant velocity
         over this time (smoothstep), since the latter is the closer one over
         the first second (mean error 0.26 m against 0.36 m at 1 s; blended
