@@ -4,8 +4,9 @@ A training checkpoint is one orbax step directory holding three items:
 `state` (the whole `TrainState`: step, params, optimizer state, base key),
 `config` (the experiment config as JSON) and `data` (the data iterator position
 as JSON). Retention keeps the last N checkpoints plus the best N by a validation
-metric. `export_policy` writes the policy-only params (no DispHead) plus the config
-for embedding; `load_policy` reads them back; `restore_params` reads a kept
+metric. `export_policy` writes the policy params (no DispHead) plus the config
+for embedding, and the auxiliary prediction head beside them when there is one;
+`load_policy` / `load_predictor` read them back; `restore_params` reads a kept
 checkpoint's params without building the model.
 """
 
