@@ -140,9 +140,13 @@ def select_candidate(
         proposals,
         previous=previous,
         previous_age=previous_age,
+        # Only the simulated horizon of the forecast is used.
         forecast=None
         if agent_forecast is None
-        else (feats.agent_index, policy.to_global(agent_forecast, state)),
+        else (
+            feats.agent_index,
+            policy.to_global(agent_forecast[:, : post_process.horizon], state),
+        ),
     )
 
 

@@ -434,14 +434,13 @@ def object_tracks(
         rows = jnp.where(index >= 0, index, box.shape[0])  # out of range: dropped
         w = jnp.clip(tau / max(blend_s, 1e-6), 0.0, 1.0)
         w = (w * w * (3.0 - 2.0 * w))[None, :, None]
-        blended = xy[jnp.clip(rows, 0, box.shape[0] - 1)] * (1 - w) + traj[..., :2] * w
+        src = jnp.clip(rows, 0, box.shape[0] - 1)  # each forecast's CV track
+        blended = xy[src] * (1 - w) + traj[..., :2] * w
         late = w[..., 0] >= 0.5
-        src_yaw = yaw[jnp.clip(rows, 0, box.shape[0] - 1)]
-        src_vel = vel_t[jnp.clip(rows, 0, box.shape[0] - 1)]
         xy = xy.at[rows].set(blended, mode="drop")
-        yaw = yaw.at[rows].set(jnp.where(late, traj[..., 2], src_yaw), mode="drop")
+        yaw = yaw.at[rows].set(jnp.where(late, traj[..., 2], yaw[src]), mode="drop")
         vel_t = vel_t.at[rows].set(
-            jnp.where(late[..., None], traj[..., 3:5], src_vel), mode="drop"
+            jnp.where(late[..., None], traj[..., 3:5], vel_t[src]), mode="drop"
         )
     size = jnp.broadcast_to(box[:, None, 2:4], xy.shape)
     return jnp.concatenate([xy, size, yaw[..., None]], -1), vel_t
