@@ -62,6 +62,17 @@ class PostProcessConfig:
       ttc_threshold_s: TTC below this fails the term (nuPlan: 0.95 s).
       ttc_horizon_s: projection horizon of the TTC check (only < threshold
         matters).
+      collision_margin_m: [m] the SDC's box is grown by this much on every side
+        in the collision check (0 = the plain nuPlan check).
+      collision_margin_per_s: [m/s] and by this much more per second of
+        look-ahead, since the forecasts of the other agents (and the
+        controller's tracking) drift with time: a plan that passes an oncoming
+        car 0.1 m apart 3 s ahead is not safe.
+      agent_time_margin: each other object's box is lengthened at both ends
+        by the distance it covers in this fraction of the look-ahead time (at
+        4 s ahead, 0.1 = +-0.4 s of its travel): the forecasts err mostly in
+        timing along the agent's path, and a crossing the rules pass with a
+        fraction of a second to spare is not safe. 0 = off.
       min_progress_m: below this best progress, every candidate's progress is 1.
       weights: (progress, TTC, comfort) weights (nuPlan: 5, 5, 2).
       learned_weight: weight of the learned softmax score.
@@ -136,6 +147,9 @@ class PostProcessConfig:
     drivable_margin: float = -0.3
     ttc_threshold_s: float = 0.95
     ttc_horizon_s: float = 1.0
+    collision_margin_m: float = 0.0
+    collision_margin_per_s: float = 0.0
+    agent_time_margin: float = 0.0
     min_progress_m: float = 5.0
     weights: tuple[float, float, float] = (5.0, 5.0, 2.0)
     learned_weight: float = 0.3
@@ -503,14 +517,23 @@ def score_rollouts(
     obj_slow = jnp.swapaxes(track[:, slow], 0, 1)  # (C', M, 5)
     vel_slow = jnp.swapaxes(track_vel[:, slow], 0, 1)  # (C', M, 2)
     obj_speed = jnp.linalg.norm(track_vel[:, steps], axis=-1)  # (M, C)
+    look_ahead = dt * (steps + 1).astype(jnp.float32)  # (C,)
+    stretch = 2.0 * config.agent_time_margin * look_ahead[:, None] * obj_speed.T
+    obj_t = obj_t.at[..., 2].add(stretch)  # lengths (C, M)
 
     def ego_boxes(p):  # (H, 3) -> (H, 5)
         return jnp.concatenate(
             [p[:, :2], jnp.broadcast_to(size, (p.shape[0], 2)), p[:, 2:3]], -1
         )
 
+    # The SDC's box, grown by the look-ahead margin (length and width).
+    grow = 2.0 * (
+        config.collision_margin_m + config.collision_margin_per_s * look_ahead
+    )  # (C,)
+
     def one(p, v):
         eb = ego_boxes(p)[steps]  # (C, 5)
+        eb = eb.at[:, 2:4].add(grow[:, None])
         ev = v[steps]
         lateral = jnp.ones((len(steps),), bool)
         _, _, fault = nuplan.collision_events(

@@ -426,3 +426,78 @@ def test_speed_progress_cap_never_outruns_the_learned_candidates():
     idx, final, terms = _pick(empty, [slow, STRAIGHT], [3.0, 0.0], **kw)
     assert terms["progress"][0] < 0.95 and terms["progress"][2] > terms["progress"][0]
     assert idx == 0 and int(np.argmax(final)) == 2
+
+
+def test_collision_margin_grows_with_look_ahead_and_vetoes_a_close_pass():
+    # An oncoming car (8 m/s along -x) one lane over at y = 2.3: the boxes (2 m
+    # wide) pass 0.3 m apart about 3 s ahead. The plain check calls straight on
+    # safe; a margin of 0.15 m per second of look-ahead (0.45 m at 3 s) does
+    # not, a constant 0.2 m margin still does, and stopping is safe under both.
+    state = _state(speeds=(10.0, -8.0), starts=(0.0, 64.0), lanes=(0.0, 2.3))
+    idx, _, terms = _pick(state, [STRAIGHT, STOP], [5.0, 0.0])
+    assert idx == 0
+    np.testing.assert_array_equal(terms["nac"], [1.0, 1.0])
+    _, _, terms = _pick(state, [STRAIGHT, STOP], [5.0, 0.0], collision_margin_m=0.2)
+    np.testing.assert_array_equal(terms["nac"], [1.0, 1.0])
+    idx, _, terms = _pick(
+        state, [STRAIGHT, STOP], [5.0, 0.0], collision_margin_per_s=0.15
+    )
+    assert idx == 1
+    np.testing.assert_array_equal(terms["nac"], [0.0, 1.0])
+    # The same pass 0.4 m wider (y = 2.7) is safe under that margin.
+    wide = _state(speeds=(10.0, -8.0), starts=(0.0, 64.0), lanes=(0.0, 2.7))
+    idx, _, terms = _pick(
+        wide, [STRAIGHT, STOP], [5.0, 0.0], collision_margin_per_s=0.15
+    )
+    assert idx == 0 and terms["nac"][0] == 1.0
+
+
+def test_stop_proposal_rescues_when_every_candidate_collides():
+    # A car stopped 25 m ahead and only candidates that drive into it: without
+    # proposals the rules reject both and the learned order decides; a factor-0
+    # speed proposal (the top candidate's path, braked to a stop over the 2 s
+    # ramp: 10 m from 10 m/s) is safe and wins.
+    state = _state(speeds=(10.0, 0.0), starts=(0.0, 35.0), lanes=(0.0, 0.0))
+    slower = _traj(X0 + 8.0 * STEP, 0.0)
+    idx, final, terms = _pick(state, [STRAIGHT, slower], [5.0, 0.0])
+    assert idx == 0 and terms["rule"].max() == 0.0
+    idx, final, terms = _pick(
+        state, [STRAIGHT, slower], [5.0, 0.0], speed_factors=(0.0,)
+    )
+    assert final.shape == (4,) and int(np.argmax(final)) == 2 and idx == 0
+    np.testing.assert_array_equal(terms["nac"], [0.0, 0.0, 1.0, 1.0])
+
+
+def test_agent_time_margin_vetoes_a_crossing_cleared_by_a_fraction_of_a_second():
+    # A car forecast to cross the SDC's lane at x = 40 (8 m/s along +y) clears
+    # it 0.18 s before straight on arrives (the SDC's front reaches x = 39 at
+    # 2.68 s, the car's rear leaves y = 1 at 2.50 s). The plain check passes
+    # straight on; +-0.2 of the look-ahead time of the car's travel (+-4.5 m at
+    # 2.8 s) does not, and stopping short stays safe.
+    state = _state(speeds=(10.0, 0.0), starts=(0.0, 40.0), lanes=(0.0, -16.75))
+    cross = _traj(np.full(H, 40.0), -16.75 + 8.0 * STEP)
+    forecast = (jnp.asarray([1]), jnp.asarray(cross[None]))
+    edges = metrics.prefilter_road_edges(state)
+    cands = jnp.asarray(np.stack([STRAIGHT, STOP]))
+
+    def pick(margin):
+        config = postprocess.PostProcessConfig(
+            speed_factors=(), forecast_blend_s=1e-6, agent_time_margin=margin
+        )
+        _, idx, _, terms = postprocess.select_plan(
+            cands,
+            jnp.asarray([5.0, 0.0]),
+            state,
+            edges,
+            _route(),
+            config,
+            forecast=forecast,
+        )
+        return int(idx), np.asarray(terms["nac"])
+
+    idx, nac = pick(0.0)
+    assert idx == 0
+    np.testing.assert_array_equal(nac, [1.0, 1.0])
+    idx, nac = pick(0.2)
+    assert idx == 1
+    np.testing.assert_array_equal(nac, [0.0, 1.0])
