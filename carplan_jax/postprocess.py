@@ -73,6 +73,14 @@ class PostProcessConfig:
         4 s ahead, 0.1 = +-0.4 s of its travel): the forecasts err mostly in
         timing along the agent's path, and a crossing the rules pass with a
         fraction of a second to spare is not safe. 0 = off.
+      vru_accel: [m/s^2] pedestrians' and cyclists' boxes grow on every side
+        by the distance they could cover from rest at this acceleration,
+        `min(vru_accel tau^2 / 2, vru_reach_m)` at look-ahead `tau`: a road
+        user standing at the kerb may start to cross (the reactive agents of
+        the benchmark do: IDM walks them along their logged path from the first
+        step, at up to 2 m/s^2), and neither the head (trained on logs where
+        they wait) nor constant velocity foresees it. 0 = off.
+      vru_reach_m: [m] the cap of that growth.
       min_progress_m: below this best progress, every candidate's progress is 1.
       weights: (progress, TTC, comfort) weights (nuPlan: 5, 5, 2).
       learned_weight: weight of the learned softmax score.
@@ -120,6 +128,11 @@ class PostProcessConfig:
         candidate, also where the expert waits. On all 1,000 synthetic-dev
         scenes with the shipped checkpoint the cap leaves CR at 1.1 % and
         costs AR[95:75] (95.08 -> 94.82) for CLS (92.84 -> 93.39), so it is off.
+      fallback_brake: [m/s^2] when the rules reject every scored plan (all
+        rule scores 0), drive the learned top candidate's path braked to a
+        stop at this deceleration (`speed_up` with factor 0) instead of the
+        learned order's favourite: with nothing safe left, the least harmful
+        choice is to slow down. None (default) = off.
       agent_forecast: how the other objects move in the simulated horizon:
         'predicted' follows the model's auxiliary prediction head
         (`policy.forecast_agents`) for the agents the model sees, and constant
@@ -150,6 +163,8 @@ class PostProcessConfig:
     collision_margin_m: float = 0.0
     collision_margin_per_s: float = 0.0
     agent_time_margin: float = 0.0
+    vru_accel: float = 0.0
+    vru_reach_m: float = 3.0
     min_progress_m: float = 5.0
     weights: tuple[float, float, float] = (5.0, 5.0, 2.0)
     learned_weight: float = 0.3
@@ -162,6 +177,7 @@ class PostProcessConfig:
     speed_factors: tuple[float, ...] = (1.2,)
     speed_ramp_s: float = 2.0
     speed_progress_cap: bool = False
+    fallback_brake: float | None = None
     agent_forecast: str = "predicted"
     forecast_blend_s: float = 2.0
 
@@ -296,6 +312,9 @@ def speed_up(
     Args:
       trajectory: `(T, 5)` (x, y, yaw, vx, vy), any frame.
       start: `(3,)` the pose at time 0 (x, y, yaw) in the same frame.
+      factor: the final rate; 0 brakes to a stop over the ramp (at the
+        candidate's speed / `ramp_s`).
+      ramp_s: [s] a float or a traced scalar.
 
     Returns:
       `(T, 5)` the re-timed trajectory (velocities scaled by the rate).
@@ -303,7 +322,7 @@ def speed_up(
     num_t = trajectory.shape[0]
     knots = dt * jnp.arange(num_t + 1, dtype=jnp.float32)  # 0, tau_1 .. tau_T
     tau = knots[1:]
-    ramp = max(ramp_s, dt)
+    ramp = jnp.maximum(ramp_s, dt)
     warped = tau + (factor - 1.0) * jnp.where(
         tau < ramp, tau**2 / (2 * ramp), tau - ramp / 2
     )
@@ -520,6 +539,13 @@ def score_rollouts(
     look_ahead = dt * (steps + 1).astype(jnp.float32)  # (C,)
     stretch = 2.0 * config.agent_time_margin * look_ahead[:, None] * obj_speed.T
     obj_t = obj_t.at[..., 2].add(stretch)  # lengths (C, M)
+    vru = (types == int(datatypes.ObjectType.PEDESTRIAN)) | (
+        types == int(datatypes.ObjectType.CYCLIST)
+    )  # (M,)
+    reach = jnp.minimum(0.5 * config.vru_accel * look_ahead**2, config.vru_reach_m)
+    obj_t = obj_t.at[..., 2:4].add(
+        jnp.where(vru[None, :, None], 2.0 * reach[:, None, None], 0.0)
+    )
 
     def ego_boxes(p):  # (H, 3) -> (H, 5)
         return jnp.concatenate(
@@ -704,4 +730,10 @@ def select_plan(
         final = final + config.consistency_weight * terms["consistency"]
     final = jnp.where(top_logits > -1e8, final, -jnp.inf)
     chosen = jnp.argmax(final)
-    return cand[chosen], top[chosen % num], final, terms
+    plan, index = cand[chosen], top[chosen % num]
+    if config.fallback_brake is not None:
+        none_safe = jnp.max(jnp.where(top_logits > -1e8, terms["rule"], 0.0)) <= 0
+        brake = speed_up(trajectories[top[0]], pose, 0.0, speed / config.fallback_brake)
+        plan = jnp.where(none_safe, brake, plan)
+        index = jnp.where(none_safe, top[0], index)
+    return plan, index, final, terms

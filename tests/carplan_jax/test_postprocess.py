@@ -501,3 +501,66 @@ def test_agent_time_margin_vetoes_a_crossing_cleared_by_a_fraction_of_a_second()
     idx, nac = pick(0.2)
     assert idx == 1
     np.testing.assert_array_equal(nac, [0.0, 1.0])
+
+
+def test_fallback_brake_stops_along_the_top_candidate_when_nothing_is_safe():
+    # Both candidates drive into a car stopped 25 m ahead. Without the fallback
+    # the learned favourite is driven; with it, the favourite's path braked at
+    # 4 m/s^2 (from 10 m/s: a stop 12.5 m on, 1.3 m/s slower every 0.3 s).
+    state = _state(speeds=(10.0, 0.0), starts=(0.0, 35.0), lanes=(0.0, 0.0))
+    edges = metrics.prefilter_road_edges(state)
+    cands = jnp.asarray(np.stack([STRAIGHT, _traj(X0 + 8.0 * STEP, 0.0)]))
+
+    def plan(**cfg):
+        config = postprocess.PostProcessConfig(speed_factors=(), **cfg)
+        out = postprocess.select_plan(
+            cands, jnp.asarray([5.0, 0.0]), state, edges, _route(), config
+        )
+        return np.asarray(out[0]), int(out[1])
+
+    driven, idx = plan()
+    assert idx == 0
+    np.testing.assert_allclose(driven, STRAIGHT)
+    braked, idx = plan(fallback_brake=4.0)
+    assert idx == 0
+    speed = np.hypot(braked[:, 3], braked[:, 4])
+    np.testing.assert_allclose(speed[:20], 10.0 - 4.0 * STEP[:20], atol=0.05)
+    np.testing.assert_allclose(speed[30:], 0.0, atol=1e-5)
+    np.testing.assert_allclose(braked[-1, :2], [X0 + 12.5, 0.0], atol=0.05)
+    # A safe candidate, when there is one, is chosen as before.
+    free = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
+    config = postprocess.PostProcessConfig(speed_factors=(), fallback_brake=4.0)
+    out = postprocess.select_plan(
+        cands,
+        jnp.asarray([5.0, 0.0]),
+        free,
+        metrics.prefilter_road_edges(free),
+        _route(),
+        config,
+    )
+    np.testing.assert_allclose(np.asarray(out[0]), STRAIGHT)
+
+
+def test_vru_margin_keeps_clear_of_a_pedestrian_at_the_kerb():
+    # A pedestrian standing 1.5 m beside the SDC's path (box edges) at x = 40,
+    # passed about 2.6-3.4 s ahead: the plain check calls straight on safe; the
+    # reach of a walker starting at 1 m/s^2 (3 m, capped, by then) does not,
+    # and the same object typed as a vehicle is not grown.
+    state = _state(speeds=(10.0, 0.0), starts=(0.0, 40.0), lanes=(0.0, -3.5))
+    meta = state.object_metadata
+    walker = dataclasses.replace(
+        state,
+        object_metadata=dataclasses.replace(
+            meta,
+            object_types=meta.object_types.at[1].set(
+                int(datatypes.ObjectType.PEDESTRIAN)
+            ),
+        ),
+    )
+    _, _, terms = _pick(walker, [STRAIGHT, STOP], [5.0, 0.0])
+    np.testing.assert_array_equal(terms["nac"], [1.0, 1.0])
+    idx, _, terms = _pick(walker, [STRAIGHT, STOP], [5.0, 0.0], vru_accel=1.0)
+    assert idx == 1
+    np.testing.assert_array_equal(terms["nac"], [0.0, 1.0])
+    _, _, terms = _pick(state, [STRAIGHT, STOP], [5.0, 0.0], vru_accel=1.0)
+    np.testing.assert_array_equal(terms["nac"], [1.0, 1.0])
