@@ -227,6 +227,8 @@ def carplan_actor(
                 # Rule score of the chosen candidate; candidates the rules pass.
                 "pp_rule": terms["rule"][chosen],
                 "pp_num_safe": jnp.sum(terms["rule"] > 0).astype(jnp.int32),
+                # ... and those without an at-fault collision.
+                "pp_num_no_collision": jnp.sum(terms["nac"] > 0).astype(jnp.int32),
             }
         selected = out.router_selected.reshape(
             out.router_selected.shape[0], r * k, out.router_selected.shape[-1]
@@ -253,6 +255,7 @@ def carplan_actor(
     if post_process is not None:
         extra_init["pp_rule"] = jnp.zeros((), jnp.float32)
         extra_init["pp_num_safe"] = jnp.zeros((), jnp.int32)
+        extra_init["pp_num_no_collision"] = jnp.zeros((), jnp.int32)
     return controller.planning_actor(
         plan_fn,
         horizon,

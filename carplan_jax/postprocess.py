@@ -132,7 +132,11 @@ class PostProcessConfig:
         rule scores 0), drive the learned top candidate's path braked to a
         stop at this deceleration (`speed_up` with factor 0) instead of the
         learned order's favourite: with nothing safe left, the least harmful
-        choice is to slow down. None (default) = off.
+        choice is to slow down. Only when every scored plan's first at-fault
+        contact is within `fallback_within_s` (a contact forecast further
+        ahead is often a false alarm, and braking for it costs progress).
+        None (default) = off.
+      fallback_within_s: [s] see `fallback_brake`.
       agent_forecast: how the other objects move in the simulated horizon:
         'predicted' follows the model's auxiliary prediction head
         (`policy.forecast_agents`) for the agents the model sees, and constant
@@ -178,6 +182,7 @@ class PostProcessConfig:
     speed_ramp_s: float = 2.0
     speed_progress_cap: bool = False
     fallback_brake: float | None = None
+    fallback_within_s: float = 2.0
     agent_forecast: str = "predicted"
     forecast_blend_s: float = 2.0
 
@@ -523,7 +528,8 @@ def score_rollouts(
       clipped at it); default all.
 
     Returns:
-      `{nac, dac, progress, ttc, comfort, rule}`, each `(N,)`.
+      `{nac, dac, progress, ttc, comfort, rule, contact_s}`, each `(N,)`;
+      `contact_s` [s]: look-ahead of the first at-fault contact (inf: none).
     """
     n, h = speeds.shape
     dt = datatypes.DT
@@ -572,6 +578,7 @@ def score_rollouts(
             lateral,
         )
         nac = nuplan.no_at_fault_collisions(fault, types)
+        contact_s = jnp.min(jnp.where(jnp.any(fault, 0), look_ahead, jnp.inf))
         sb, sv = ego_boxes(p)[slow], v[slow]  # (C', 5), (C',)
         road = jax.vmap(lambda b: nuplan.corner_road_distance(b, z, road_edges))(sb)
         dac = (jnp.max(road) <= config.drivable_margin).astype(jnp.float32)
@@ -584,9 +591,9 @@ def score_rollouts(
         moving = sv >= 0.05
         ttc_ok = jnp.all((ttc >= config.ttc_threshold_s) | ~moving)
         comfort = nuplan.comfort_ok(p[:, 0], p[:, 1], p[:, 2], jnp.ones((h,), bool))
-        return nac, dac, ttc_ok.astype(jnp.float32), comfort
+        return nac, dac, ttc_ok.astype(jnp.float32), comfort, contact_s
 
-    nac, dac, ttc, comfort = jax.vmap(one)(poses, speeds)
+    nac, dac, ttc, comfort, contact_s = jax.vmap(one)(poses, speeds)
 
     has_route = jnp.sum(route_valid) >= 2
     start = poses[:, 0, :2]
@@ -615,6 +622,7 @@ def score_rollouts(
         "ttc": ttc,
         "comfort": comfort,
         "rule": rule,
+        "contact_s": contact_s,
     }
 
 
@@ -732,7 +740,12 @@ def select_plan(
     chosen = jnp.argmax(final)
     plan, index = cand[chosen], top[chosen % num]
     if config.fallback_brake is not None:
-        none_safe = jnp.max(jnp.where(top_logits > -1e8, terms["rule"], 0.0)) <= 0
+        scored = top_logits > -1e8
+        none_safe = jnp.max(jnp.where(scored, terms["rule"], 0.0)) <= 0
+        none_safe &= (
+            jnp.max(jnp.where(scored, terms["contact_s"], -jnp.inf))
+            <= config.fallback_within_s
+        )
         brake = speed_up(trajectories[top[0]], pose, 0.0, speed / config.fallback_brake)
         plan = jnp.where(none_safe, brake, plan)
         index = jnp.where(none_safe, top[0], index)

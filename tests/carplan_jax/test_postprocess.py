@@ -505,8 +505,8 @@ def test_agent_time_margin_vetoes_a_crossing_cleared_by_a_fraction_of_a_second()
 
 def test_fallback_brake_stops_along_the_top_candidate_when_nothing_is_safe():
     # Both candidates drive into a car stopped 25 m ahead. Without the fallback
-    # the learned favourite is driven; with it, the favourite's path braked at
-    # 4 m/s^2 (from 10 m/s: a stop 12.5 m on, 1.3 m/s slower every 0.3 s).
+    # the learned favourite is driven; with it (and both contacts within its
+    # horizon), the favourite's path braked at 4 m/s^2 (a stop 12.5 m on).
     state = _state(speeds=(10.0, 0.0), starts=(0.0, 35.0), lanes=(0.0, 0.0))
     edges = metrics.prefilter_road_edges(state)
     cands = jnp.asarray(np.stack([STRAIGHT, _traj(X0 + 8.0 * STEP, 0.0)]))
@@ -516,12 +516,17 @@ def test_fallback_brake_stops_along_the_top_candidate_when_nothing_is_safe():
         out = postprocess.select_plan(
             cands, jnp.asarray([5.0, 0.0]), state, edges, _route(), config
         )
-        return np.asarray(out[0]), int(out[1])
+        return np.asarray(out[0]), int(out[1]), np.asarray(out[3]["contact_s"])
 
-    driven, idx = plan()
+    driven, idx, contact_s = plan()
     assert idx == 0
     np.testing.assert_allclose(driven, STRAIGHT)
-    braked, idx = plan(fallback_brake=4.0)
+    # First contacts: 2.05 s and 2.56 s ahead, on the 0.2 s check grid.
+    assert 2.0 <= contact_s[0] <= 2.4 and 2.4 <= contact_s[1] <= 2.8
+    # The slower candidate's contact is beyond the default 2 s: no fallback.
+    driven, _, _ = plan(fallback_brake=4.0)
+    np.testing.assert_allclose(driven, STRAIGHT)
+    braked, idx, _ = plan(fallback_brake=4.0, fallback_within_s=3.0)
     assert idx == 0
     speed = np.hypot(braked[:, 3], braked[:, 4])
     np.testing.assert_allclose(speed[:20], 10.0 - 4.0 * STEP[:20], atol=0.05)
@@ -529,7 +534,9 @@ def test_fallback_brake_stops_along_the_top_candidate_when_nothing_is_safe():
     np.testing.assert_allclose(braked[-1, :2], [X0 + 12.5, 0.0], atol=0.05)
     # A safe candidate, when there is one, is chosen as before.
     free = _state(speeds=(10.0,), starts=(0.0,), lanes=(0.0,))
-    config = postprocess.PostProcessConfig(speed_factors=(), fallback_brake=4.0)
+    config = postprocess.PostProcessConfig(
+        speed_factors=(), fallback_brake=4.0, fallback_within_s=3.0
+    )
     out = postprocess.select_plan(
         cands,
         jnp.asarray([5.0, 0.0]),
