@@ -167,6 +167,9 @@ def test_post_processing_runs_inside_the_closed_loop():
     assert np.all((extra["pp_rule"] >= 0.0) & (extra["pp_rule"] <= 1.0))
     scored = (2 + len(pp.speed_factors)) * pp.top_n  # candidates, snapped, sped up
     assert np.all(extra["pp_num_safe"] <= scored)
+    # A safe plan is collision-free; collision-free ones may still fail a rule.
+    assert np.all(extra["pp_num_safe"] <= extra["pp_num_no_collision"])
+    assert np.all(extra["pp_num_no_collision"] <= scored)
     # With the prediction head beside the policy params the other agents follow
     # its forecast: the same rollout runs, and the choice can only change.
     full = jax.tree.map(
