@@ -67,19 +67,23 @@ class PostProcessConfig:
       collision_margin_per_s: [m/s] and by this much more per second of
         look-ahead, since the forecasts of the other agents (and the
         controller's tracking) drift with time: a plan that passes an oncoming
-        car 0.1 m apart 3 s ahead is not safe.
+        car 0.1 m apart 3 s ahead is not safe. 0.1 m/s changed no collision
+        on 512 synthetic-dev scenes (the remaining ones are not near misses).
       agent_time_margin: each other object's box is lengthened at both ends
         by the distance it covers in this fraction of the look-ahead time (at
         4 s ahead, 0.1 = +-0.4 s of its travel): the forecasts err mostly in
         timing along the agent's path, and a crossing the rules pass with a
-        fraction of a second to spare is not safe. 0 = off.
+        fraction of a second to spare is not safe. 0 = off: 0.1 / 0.2 changed
+        no collision on 368 synthetic-dev scenes (AR[95:75] +0.00 / -0.38).
       vru_accel: [m/s^2] pedestrians' and cyclists' boxes grow on every side
         by the distance they could cover from rest at this acceleration,
         `min(vru_accel tau^2 / 2, vru_reach_m)` at look-ahead `tau`: a road
         user standing at the kerb may start to cross (the reactive agents of
         the benchmark do: IDM walks them along their logged path from the first
         step, at up to 2 m/s^2), and neither the head (trained on logs where
-        they wait) nor constant velocity foresees it. 0 = off.
+        they wait) nor constant velocity foresees it. 0 = off: 1.0 costs
+        AR[95:75] 1.9 on 96 synthetic-dev scenes (the SDC crawls past every
+        pedestrian near the road).
       vru_reach_m: [m] the cap of that growth.
       min_progress_m: below this best progress, every candidate's progress is 1.
       weights: (progress, TTC, comfort) weights (nuPlan: 5, 5, 2).
@@ -135,7 +139,9 @@ class PostProcessConfig:
         choice is to slow down. Only when every scored plan's first at-fault
         contact is within `fallback_within_s` (a contact forecast further
         ahead is often a false alarm, and braking for it costs progress).
-        None (default) = off.
+        None (default) = off. 4.0 on 512 synthetic-dev scenes with the
+        shipped checkpoint (reactive): AR[95:75] 95.90, CR 0.59 % against
+        95.86, 0.78 % (one collision fewer, no other episode worse off).
       fallback_within_s: [s] see `fallback_brake`.
       agent_forecast: how the other objects move in the simulated horizon:
         'predicted' follows the model's auxiliary prediction head
