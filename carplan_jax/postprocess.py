@@ -139,9 +139,11 @@ class PostProcessConfig:
         choice is to slow down. Only when every scored plan's first at-fault
         contact is within `fallback_within_s` (a contact forecast further
         ahead is often a false alarm, and braking for it costs progress).
-        None (default) = off. 4.0 on 512 synthetic-dev scenes with the
-        shipped checkpoint (reactive): AR[95:75] 95.90, CR 0.59 % against
-        95.86, 0.78 % (one collision fewer, no other episode worse off).
+        None = off. 4.0 (default) was chosen on 512 synthetic-dev scenes with
+        the shipped checkpoint (reactive): AR[95:75] 95.90, CR 0.59 % against
+        95.86, 0.78 % (one collision fewer, no other episode worse off); on
+        all 1,000 synthetic-val scenes 95.04 / CR 1.20 % against 94.54 /
+        1.90 % without it.
       fallback_within_s: [s] see `fallback_brake`.
       agent_forecast: how the other objects move in the simulated horizon:
         'predicted' follows the model's auxiliary prediction head
@@ -187,7 +189,7 @@ class PostProcessConfig:
     speed_factors: tuple[float, ...] = (1.2,)
     speed_ramp_s: float = 2.0
     speed_progress_cap: bool = False
-    fallback_brake: float | None = None
+    fallback_brake: float | None = 4.0
     fallback_within_s: float = 2.0
     agent_forecast: str = "predicted"
     forecast_blend_s: float = 2.0

@@ -518,7 +518,7 @@ def test_fallback_brake_stops_along_the_top_candidate_when_nothing_is_safe():
         )
         return np.asarray(out[0]), int(out[1]), np.asarray(out[3]["contact_s"])
 
-    driven, idx, contact_s = plan()
+    driven, idx, contact_s = plan(fallback_brake=None)
     assert idx == 0
     np.testing.assert_allclose(driven, STRAIGHT)
     # First contacts: 2.05 s and 2.56 s ahead, on the 0.2 s check grid.
