@@ -551,15 +551,18 @@ def score_rollouts(
     vel_slow = jnp.swapaxes(track_vel[:, slow], 0, 1)  # (C', M, 2)
     obj_speed = jnp.linalg.norm(track_vel[:, steps], axis=-1)  # (M, C)
     look_ahead = dt * (steps + 1).astype(jnp.float32)  # (C,)
-    stretch = 2.0 * config.agent_time_margin * look_ahead[:, None] * obj_speed.T
-    obj_t = obj_t.at[..., 2].add(stretch)  # lengths (C, M)
-    vru = (types == int(datatypes.ObjectType.PEDESTRIAN)) | (
-        types == int(datatypes.ObjectType.CYCLIST)
-    )  # (M,)
-    reach = jnp.minimum(0.5 * config.vru_accel * look_ahead**2, config.vru_reach_m)
-    obj_t = obj_t.at[..., 2:4].add(
-        jnp.where(vru[None, :, None], 2.0 * reach[:, None, None], 0.0)
-    )
+    # The margins are static settings: off, they add nothing to the graph.
+    if config.agent_time_margin:
+        stretch = 2.0 * config.agent_time_margin * look_ahead[:, None] * obj_speed.T
+        obj_t = obj_t.at[..., 2].add(stretch)  # lengths (C, M)
+    if config.vru_accel:
+        vru = (types == int(datatypes.ObjectType.PEDESTRIAN)) | (
+            types == int(datatypes.ObjectType.CYCLIST)
+        )  # (M,)
+        reach = jnp.minimum(0.5 * config.vru_accel * look_ahead**2, config.vru_reach_m)
+        obj_t = obj_t.at[..., 2:4].add(
+            jnp.where(vru[None, :, None], 2.0 * reach[:, None, None], 0.0)
+        )
 
     def ego_boxes(p):  # (H, 3) -> (H, 5)
         return jnp.concatenate(
@@ -573,7 +576,8 @@ def score_rollouts(
 
     def one(p, v):
         eb = ego_boxes(p)[steps]  # (C, 5)
-        eb = eb.at[:, 2:4].add(grow[:, None])
+        if config.collision_margin_m or config.collision_margin_per_s:
+            eb = eb.at[:, 2:4].add(grow[:, None])
         ev = v[steps]
         lateral = jnp.ones((len(steps),), bool)
         _, _, fault = nuplan.collision_events(
@@ -744,11 +748,11 @@ def select_plan(
             config.consistency_scale_m,
         )
         final = final + config.consistency_weight * terms["consistency"]
-    final = jnp.where(top_logits > -1e8, final, -jnp.inf)
+    scored = top_logits > -1e8
+    final = jnp.where(scored, final, -jnp.inf)
     chosen = jnp.argmax(final)
     plan, index = cand[chosen], top[chosen % num]
     if config.fallback_brake is not None:
-        scored = top_logits > -1e8
         none_safe = jnp.max(jnp.where(scored, terms["rule"], 0.0)) <= 0
         none_safe &= (
             jnp.max(jnp.where(scored, terms["contact_s"], -jnp.inf))
