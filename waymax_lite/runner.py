@@ -118,17 +118,30 @@ def _nuplan_scorer(num_steps: int):
 
 
 def _indexed_batches(
-    items: Iterable[tuple[int, datatypes.SimulatorState]], batch_size: int
+    items: Iterable[tuple[int, datatypes.SimulatorState]],
+    batch_size: int,
+    multiple: int = 1,
 ) -> Iterator[tuple[datatypes.SimulatorState, list[int]]]:
-    """`(batch, indices of its real scenarios)`; the last batch is padded."""
+    """`(batch, indices of its real scenarios)`; the last batch is padded.
+
+    Every batch has `batch_size` scenarios (one compiled program per run),
+    except when there are fewer scenarios than that in all: the one batch is
+    then padded only to a multiple of `multiple` (the local devices), so that
+    evaluating one scene does not roll out `batch_size` copies of it.
+    """
     iterator = iter(items)
+    first = True
     while True:
         chunk = list(itertools.islice(iterator, batch_size))
         if not chunk:
             return
+        size = batch_size
+        if first and len(chunk) < batch_size:
+            size = min(batch_size, -(-len(chunk) // multiple) * multiple)
+        first = False
         indices = [i for i, _ in chunk]
         states = [s for _, s in chunk]
-        states += [states[-1]] * (batch_size - len(states))
+        states += [states[-1]] * (size - len(states))
         host = [jax.tree.map(np.asarray, s) for s in states]
         yield jax.tree.map(lambda *xs: np.stack(xs), *host), indices
 
@@ -218,22 +231,25 @@ def evaluate_policy(
     in_axes = None if scenario_params_fn is None else (None, 0)
     fn = rollout.make_batched_rollout(sdc_actor, config, params_in_axes=in_axes)
     score_fn = _nuplan_scorer(config.num_steps) if nuplan_score else None
-    sharding = batch_sharding(batch_size)
+    batch_sharding(batch_size)  # a batch size the devices cannot split: fail now
     base = jax.random.key(seed)
     rows: list[dict[str, Any]] = []
     left = None if total is None else max(total - len(done), 0)
     bar = tqdm(total=left, desc=description, unit="scn", disable=not progress)
     start = time.perf_counter()
     computed = 0
-    for batch, indices in _indexed_batches(own(), batch_size):
+    devices = len(jax.local_devices())
+    for batch, indices in _indexed_batches(own(), batch_size, devices):
+        size = len(batch.timestep)
+        sharding = batch_sharding(size)
         num_real = len(indices)
-        padded = np.asarray(indices + [indices[-1]] * (batch_size - num_real))
+        padded = np.asarray(indices + [indices[-1]] * (size - num_real))
         keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(padded))
         call_params = params
         if scenario_params_fn is not None:
             per = [
                 scenario_params_fn(jax.tree.map(lambda x, i=i: x[i], batch))
-                for i in range(batch_size)
+                for i in range(size)
             ]
             stacked = jax.tree.map(
                 lambda *xs: np.stack([np.asarray(x) for x in xs]), *per

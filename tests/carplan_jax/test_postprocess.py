@@ -174,9 +174,11 @@ def test_snapped_proposal_rescues_an_understeering_candidate():
     edges = metrics.prefilter_road_edges(state)
     cands = jnp.asarray(VEER[None])
     proposal = jnp.asarray(STRAIGHT[None])
-    plan, idx, final, terms = postprocess.select_plan(
-        cands, jnp.zeros(1), state, edges, _route(), config, proposals=proposal
-    )
+    plan, idx, final, terms = jax.jit(
+        lambda c, p: postprocess.select_plan(
+            c, jnp.zeros(1), state, edges, _route(), config, proposals=p
+        )
+    )(cands, proposal)
     assert int(idx) == 0
     np.testing.assert_array_equal(np.asarray(terms["dac"]), [0.0, 1.0])
     np.testing.assert_allclose(np.asarray(plan), STRAIGHT)
@@ -249,19 +251,18 @@ def test_consistency_breaks_ties_but_never_overrules_safety():
     right = _traj(X0 + 10.0 * STEP, -0.5)
     config = postprocess.PostProcessConfig(snap_to_reference=False)
 
-    def pick(cands, logits, previous):
-        plan = controller.Plan(
-            xy=jnp.asarray(previous[:, :2]), yaw=jnp.asarray(previous[:, 2]), valid=True
+    @jax.jit
+    def select(cands, logits, previous):
+        plan = controller.Plan(xy=previous[:, :2], yaw=previous[:, 2], valid=True)
+        return postprocess.select_plan(
+            cands, logits, state, edges, _route(), config, previous=plan, previous_age=0
         )
-        out = postprocess.select_plan(
+
+    def pick(cands, logits, previous):
+        out = select(
             jnp.asarray(np.stack(cands)),
             jnp.asarray(logits, jnp.float32),
-            state,
-            edges,
-            _route(),
-            config,
-            previous=plan,
-            previous_age=0,
+            jnp.asarray(previous),
         )
         return int(out[1]), jax.tree.map(np.asarray, out[3])
 
@@ -484,15 +485,11 @@ def test_agent_time_margin_vetoes_a_crossing_cleared_by_a_fraction_of_a_second()
         config = postprocess.PostProcessConfig(
             speed_factors=(), forecast_blend_s=1e-6, agent_time_margin=margin
         )
-        _, idx, _, terms = postprocess.select_plan(
-            cands,
-            jnp.asarray([5.0, 0.0]),
-            state,
-            edges,
-            _route(),
-            config,
-            forecast=forecast,
-        )
+        _, idx, _, terms = jax.jit(
+            lambda c, f: postprocess.select_plan(
+                c, jnp.asarray([5.0, 0.0]), state, edges, _route(), config, forecast=f
+            )
+        )(cands, forecast)
         return int(idx), np.asarray(terms["nac"])
 
     idx, nac = pick(0.0)
@@ -513,9 +510,11 @@ def test_fallback_brake_stops_along_the_top_candidate_when_nothing_is_safe():
 
     def plan(**cfg):
         config = postprocess.PostProcessConfig(speed_factors=(), **cfg)
-        out = postprocess.select_plan(
-            cands, jnp.asarray([5.0, 0.0]), state, edges, _route(), config
-        )
+        out = jax.jit(
+            lambda c: postprocess.select_plan(
+                c, jnp.asarray([5.0, 0.0]), state, edges, _route(), config
+            )
+        )(cands)
         return np.asarray(out[0]), int(out[1]), np.asarray(out[3]["contact_s"])
 
     driven, idx, contact_s = plan(fallback_brake=None)
@@ -537,14 +536,12 @@ def test_fallback_brake_stops_along_the_top_candidate_when_nothing_is_safe():
     config = postprocess.PostProcessConfig(
         speed_factors=(), fallback_brake=4.0, fallback_within_s=3.0
     )
-    out = postprocess.select_plan(
-        cands,
-        jnp.asarray([5.0, 0.0]),
-        free,
-        metrics.prefilter_road_edges(free),
-        _route(),
-        config,
-    )
+    free_edges = metrics.prefilter_road_edges(free)
+    out = jax.jit(
+        lambda c: postprocess.select_plan(
+            c, jnp.asarray([5.0, 0.0]), free, free_edges, _route(), config
+        )
+    )(cands)
     np.testing.assert_allclose(np.asarray(out[0]), STRAIGHT)
 
 

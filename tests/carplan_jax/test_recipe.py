@@ -132,7 +132,8 @@ def test_perturb_batch_draws_per_sample_and_skips_slow_avs(tiny):
     cfg = config.override(tiny, ["augment.perturb_prob=1.0"])
     fast, slow = _straight_sample(tiny, 10.0), _straight_sample(tiny, 0.5)
     batch = jax.tree.map(lambda a, b: np.stack([a, a, b]), fast, slow)
-    out = augment.perturb_batch(batch, jax.random.key(1), cfg)
+    perturb = jax.jit(augment.perturb_batch, static_argnums=2)
+    out = perturb(batch, jax.random.key(1), cfg)
     ref_y = np.asarray(out.features.ref_pos[:, 0, 0, 1])
     assert abs(ref_y[0]) > 1e-3 and abs(ref_y[1]) > 1e-3 and ref_y[0] != ref_y[1]
     assert ref_y[2] == 0.0  # below min_speed: unchanged
@@ -221,14 +222,16 @@ def test_model_reads_the_on_route_flags(tiny):
     sample = _straight_sample(tiny)
     f = jax.tree.map(jnp.asarray, sample.features)
     params = policy.init(jax.random.key(0), tiny)
-    base = policy.plan(params, f, tiny)
-    flipped = policy.plan(params, f.replace(ref_on_route=~f.ref_on_route), tiny)
+    # One program per config (op by op the model takes most of a minute on CPU).
+    plan = jax.jit(policy.plan, static_argnums=2)
+    base = plan(params, f, tiny)
+    flipped = plan(params, f.replace(ref_on_route=~f.ref_on_route), tiny)
     assert not np.allclose(np.asarray(base.logits), np.asarray(flipped.logits))
     # map tokens: a valid lane piece marked on-route changes the plan
     m = f.map_valid.at[0, :].set(True)
     f2 = f.replace(map_valid=m, map_type=f.map_type.at[0].set(types.MAP_LANE))
-    a = policy.plan(params, f2, tiny)
-    b = policy.plan(
+    a = plan(params, f2, tiny)
+    b = plan(
         params, f2.replace(map_on_route=f2.map_on_route.at[0].set(True)), tiny
     )
     assert not np.allclose(np.asarray(a.trajectories), np.asarray(b.trajectories))
@@ -237,8 +240,8 @@ def test_model_reads_the_on_route_flags(tiny):
         tiny, model=dataclasses.replace(tiny.model, route_embedding=False)
     )
     p_old = policy.init(jax.random.key(0), old)
-    x = policy.plan(p_old, f, old)
-    y = policy.plan(p_old, f.replace(ref_on_route=~f.ref_on_route), old)
+    x = plan(p_old, f, old)
+    y = plan(p_old, f.replace(ref_on_route=~f.ref_on_route), old)
     np.testing.assert_array_equal(np.asarray(x.logits), np.asarray(y.logits))
 
 
@@ -340,9 +343,12 @@ def test_compute_loss_adds_z_and_drivable_terms(tiny):
     batch = jax.tree.map(lambda x: jnp.asarray(np.stack([x, x])), sample)
     params = policy.init_train(jax.random.key(0), tiny)
     lc = tiny.loss
-    total, m = losses.compute_loss(
-        params, batch, jax.random.key(1), tiny, deterministic=True
-    )
+    # Jitted: the model and loss op by op take a minute on CPU.
+    total, m = jax.jit(
+        lambda p, b: losses.compute_loss(
+            p, b, jax.random.key(1), tiny, deterministic=True
+        )
+    )(params, batch)
     want = (
         lc.w_reg * m["reg"]
         + lc.w_cls * m["cls"]

@@ -28,7 +28,9 @@ def test_data_checks_60_scenes():
     _check(60)
 
 
-@pytest.mark.slow
+# The generator is frozen and the 60 scenes above run the same checks in CI;
+# this audit of 200 more (about 3 minutes) runs with `pytest -m exhaustive`.
+@pytest.mark.exhaustive
 def test_data_checks_200_more_scenes():
     r = _check(200, start=60)
     assert np.isfinite(r["gen_cpu_s_per_scene"])

@@ -102,8 +102,14 @@ def _scene(tracks, types=None, lanes=((0.0, 1.0), (3.5, 1.0)), edges=(-2.0, 6.0)
     return state.replace(sim_trajectory=state.log_trajectory, timestep=jnp.int32(90))
 
 
+# Jitted (one program per scene shape): op by op the scorer costs seconds a call.
+_episode_scores = jax.jit(
+    nuplan.episode_scores, static_argnames=("first_step", "num_steps", "config")
+)
+
+
 def _score(state, **kw):
-    return {k: float(v) for k, v in nuplan.episode_scores(state, **kw).items()}
+    return {k: float(v) for k, v in _episode_scores(state, **kw).items()}
 
 
 FAR = _track(x=300.0, y=3.5)  # a parked car far away: never involved

@@ -90,3 +90,26 @@ def test_nuplan_score_can_be_turned_off():
         nuplan_score=False,
     )
     assert nuplan.CLS_KEY not in res.episodes and nuplan.CLS_KEY not in res.summary
+
+
+@pytest.mark.parametrize(
+    ("num", "batch_size", "multiple", "sizes"),
+    [
+        (4, 3, 1, [3, 3]),  # the last batch is padded to the full size
+        (2, 32, 1, [2]),  # fewer scenes than one batch: no padding to 32
+        (3, 32, 2, [4]),  # ... only up to a multiple of the devices
+        (3, 3, 2, [3]),  # never beyond the batch size asked for
+    ],
+)
+def test_batches_pad_the_last_one_and_a_lone_short_one_only_to_the_devices(
+    num, batch_size, multiple, sizes
+):
+    states = [straight_road_scene(scenario_id=f"s{i}") for i in range(num)]
+    got = list(runner._indexed_batches(enumerate(states), batch_size, multiple))
+    assert [len(b.timestep) for b, _ in got] == sizes
+    assert [i for _, idx in got for i in idx] == list(range(num))
+    last, idx = got[-1]
+    # Padding repeats the last real scenario.
+    ids = np.asarray(last.scenario_id)
+    assert all((ids[k] == ids[len(idx) - 1]).all() for k in range(len(idx), len(ids)))
+    assert len(idx) == 1 or (ids[0] != ids[len(idx) - 1]).any()
