@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import pathlib
+import subprocess
+import sys
 
 import pytest
 
@@ -21,6 +23,30 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 # cost more than they save (a third of the suite's time on 2 cores). Children
 # inherit it, so they share the cached programs of this process and each other.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# XLA's CPU fusion emitters take about twice as long to compile the tiny model's
+# train step as the older elemental emitters (13 s against 22 s); the suite is
+# almost all compiling. An unknown flag aborts the process, so a newer jaxlib
+# that drops it is probed first (once; workers and children inherit the answer).
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _with_fast_compile() -> None:
+    if os.environ.get("CARPLAN_TEST_FAST_COMPILE") is None:
+        flags = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAG}".strip()
+        probe = subprocess.run(
+            [sys.executable, "-c", "import jax; jax.devices()"],
+            env={**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"},
+            capture_output=True,
+            timeout=300,
+        )
+        os.environ["CARPLAN_TEST_FAST_COMPILE"] = str(int(probe.returncode == 0))
+    flags = os.environ.get("XLA_FLAGS", "")
+    known = os.environ["CARPLAN_TEST_FAST_COMPILE"] == "1"
+    if known and FAST_COMPILE_FLAG not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAG}".strip()
+
+
+_with_fast_compile()
 WOMD_DIR = ROOT.parent / "shared" / "data" / "womd"
 WOMD_EXAMPLE = WOMD_DIR / "motion_data_one_example.tfrecord"
 WOMD_SCENARIO = WOMD_DIR / "motion_data_one_scenario.tfrecord"

@@ -84,7 +84,8 @@ def _env(**extra: str) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}"
     env["JAX_PLATFORMS"] = "cpu"
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
+    devices = "--xla_force_host_platform_device_count=1"
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {devices}"  # + the suite's flags
     env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
     for key in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
         env.pop(key, None)

@@ -421,6 +421,8 @@ def _child_env(**extra) -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = f"{ROOT}{os.pathsep}{env.get('PYTHONPATH', '')}"
     env["JAX_PLATFORMS"] = "cpu"
+    if "XLA_FLAGS" in extra:  # added to the suite's flags (conftest), not instead
+        extra["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {extra['XLA_FLAGS']}"
     env.update(extra)
     return env
 

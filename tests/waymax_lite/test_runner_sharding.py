@@ -29,7 +29,9 @@ def _run(num_devices):
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={num_devices}",
+        # The suite's flags (conftest) and the device count.
+        XLA_FLAGS=f"{os.environ.get('XLA_FLAGS', '')} "
+        f"--xla_force_host_platform_device_count={num_devices}",
     )
     out = subprocess.run(
         [sys.executable, "-c", SCRIPT.format(here=str(HERE))],
