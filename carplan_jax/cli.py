@@ -209,7 +209,7 @@ def run_eval(args: argparse.Namespace) -> int:
             )
             records.append(results.run_record(name, mode, res))
         for pp in pp_modes:
-            name = "CarPLAN" if pp is None else "CarPLAN + post-processing"
+            name = args.label if pp is None else f"{args.label} + post-processing"
             run = f"carplan{'' if pp is None else '_pp'}-{mode}"
             settings = {} if pp is None else {"post_process": dataclasses.asdict(pp)}
             run_params = params
@@ -339,6 +339,7 @@ def run_demo(args: argparse.Namespace) -> int:
         num=args.num,
         agents="idm",
         replan_every=1,
+        label="CarPLAN",
         baselines="log,log_plan,constant_velocity,stationary,idm_route",
         no_breakdown=False,
         post_process=args.post_process,
@@ -371,6 +372,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--num", type=int, default=None)
     ev.add_argument("--agents", choices=["idm", "log", "both"], default="idm")
     ev.add_argument("--replan-every", type=int, default=1)
+    ev.add_argument(
+        "--label",
+        default="CarPLAN",
+        help="the checkpoint's row name in the tables, e.g. baseline "
+        "(post-processing adds ' + post-processing')",
+    )
     ev.add_argument(
         "--baselines", default="log,log_plan,constant_velocity,stationary,idm_route"
     )

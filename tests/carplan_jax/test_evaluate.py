@@ -92,6 +92,8 @@ def test_eval_command_writes_results_and_gif(tmp_path, tiny, capsys):
             "2",
             "--gifs",
             "1",
+            "--label",
+            "tiny CarPLAN",
             "--out",
             str(out),
             "--quiet",
@@ -99,10 +101,10 @@ def test_eval_command_writes_results_and_gif(tmp_path, tiny, capsys):
     )
     assert rc == 0
     text = capsys.readouterr().out
-    assert "| CarPLAN (reactive) |" in text and "| stationary (reactive) |" in text
+    assert "| tiny CarPLAN (reactive) |" in text and "| stationary (reactive) |" in text
     payload = json.loads((out / "results.json").read_text())
     records = payload["runs"]
-    assert [r["name"] for r in records] == ["stationary", "CarPLAN"]
+    assert [r["name"] for r in records] == ["stationary", "tiny CarPLAN"]
     assert len(records[1]["per_scenario"]["scenario_id"]) == 2
     assert isinstance(records[1]["extra"]["failures"], list)
     md = (out / "results.md").read_text()
