@@ -231,7 +231,7 @@ def evaluate_policy(
     in_axes = None if scenario_params_fn is None else (None, 0)
     fn = rollout.make_batched_rollout(sdc_actor, config, params_in_axes=in_axes)
     score_fn = _nuplan_scorer(config.num_steps) if nuplan_score else None
-    batch_sharding(batch_size)  # a batch size the devices cannot split: fail now
+    full_sharding = batch_sharding(batch_size)  # fails now if devices cannot split it
     base = jax.random.key(seed)
     rows: list[dict[str, Any]] = []
     left = None if total is None else max(total - len(done), 0)
@@ -241,7 +241,8 @@ def evaluate_policy(
     devices = len(jax.local_devices())
     for batch, indices in _indexed_batches(own(), batch_size, devices):
         size = len(batch.timestep)
-        sharding = batch_sharding(size)
+        # Only a lone batch shorter than `batch_size` needs its own placement.
+        sharding = full_sharding if size == batch_size else batch_sharding(size)
         num_real = len(indices)
         padded = np.asarray(indices + [indices[-1]] * (size - num_real))
         keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.asarray(padded))
