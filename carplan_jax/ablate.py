@@ -4,6 +4,7 @@ loop on the same scenes, and tabulated with seed spread and paired bootstrap CIs
     carplan ablate --table A --config cpu --seeds 0,1,2 --workdir runs/ablate_A
                    [--steps N] [--set k=v ...] [--data synthetic-val] [--num N]
                    [--agents both] [--variants Baseline,CarPLAN] [--report-only]
+                   [--adopt CarPLAN:0=checkpoints/carplan_cpu]
 
 Every variant of a table shares the preset, the `--set` overrides, the data,
 the schedule (`--steps`) and the seeds; only its own switches differ (`TABLES`).
@@ -19,9 +20,13 @@ The budget per run is therefore equal by construction. Layout:
 
 A killed study resumes: a finished training (`train_summary.json`) or
 evaluation file is never recomputed, an unfinished training resumes from its
-last checkpoint. Differences to the table's reference variant come with a 95 %
-paired bootstrap interval over scenes (seeds resampled too, see
-`paired_bootstrap`), so the verdict reflects both scene and training noise.
+last checkpoint. A run trained before, with exactly the cell's config (an
+exported `carplan train` run: `config.json`, `params/`, its `train_log.jsonl`),
+can be adopted as that cell instead of being trained again (`adopt_run`; any
+config difference is an error naming the keys). Differences to the table's
+reference variant come with a 95 % paired bootstrap interval over scenes
+(seeds resampled too, see `paired_bootstrap`), so the verdict reflects both
+scene and training noise.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ from waymax_lite import evaluation, nuplan, results
 __all__ = [
     "TABLES",
     "Table",
+    "adopt_run",
     "paired_bootstrap",
     "run_ablation",
     "summarize",
@@ -349,6 +355,101 @@ def _write_json(path: pathlib.Path, obj: Any) -> None:
     tmp.replace(path)  # atomic: a killed study never leaves half a file
 
 
+def _run_config(
+    table: Table, name: str, seed: int, config: str, shared: Sequence[str]
+) -> tuple[list[str], Any]:
+    """The overrides and the config of one cell (variant x seed)."""
+    from carplan_jax import config as _config  # noqa: PLC0415
+
+    sets = [*shared, *table.variants[name], f"train.seed={seed}"]
+    return sets, _config.load_config(config, sets)
+
+
+def adopt_run(
+    source: str | pathlib.Path,
+    run_dir: str | pathlib.Path,
+    cfg: Any,
+    overrides: Sequence[str] = (),
+) -> dict[str, Any]:
+    """Makes an exported run the finished training of one study cell.
+
+    The run must have been trained with exactly the cell's config: its saved
+    `config.json` is compared key by key with `cfg` (the model, the data, the
+    schedule, the seed, everything). The source is not modified: its policy is
+    copied to `run_dir/policy_best`, its log to `run_dir/log.jsonl`, and
+    `train_summary.json` records where it came from.
+
+    Args:
+      source: an exported run: `config.json`, `params/` (optionally
+        `predictor/`) and the run's log as `train_log.jsonl` or `log.jsonl`,
+        whose `done` event names the selected step.
+      run_dir: the cell's directory (`workdir/<variant>/seed<k>`).
+      cfg: the cell's config.
+      overrides: the cell's overrides (recorded).
+
+    Returns:
+      The written train summary.
+
+    Raises:
+      ValueError: the source lacks a file, or its config differs from `cfg`.
+    """
+    import shutil  # noqa: PLC0415
+
+    from carplan_jax import train  # noqa: PLC0415
+
+    source = pathlib.Path(source).absolute()
+    run_dir = pathlib.Path(run_dir)
+    logs = [p for p in (source / "train_log.jsonl", source / "log.jsonl") if p.exists()]
+    for need, ok in (
+        ("config.json", (source / "config.json").exists()),
+        ("params/", (source / "params").is_dir()),
+        ("train_log.jsonl", bool(logs)),
+    ):
+        if not ok:
+            raise ValueError(f"cannot adopt {source}: no {need}")
+    saved = json.loads((source / "config.json").read_text())
+    diffs = train.config_differences(saved, train.config_to_dict(cfg))
+    if diffs:
+        lines = "\n".join(f"  {k}: run {a!r} != cell {b!r}" for k, a, b in diffs)
+        raise ValueError(
+            f"cannot adopt {source}: it was trained with another config:\n{lines}"
+        )
+    events = [json.loads(x) for x in logs[0].read_text().splitlines() if x.strip()]
+    done = [e for e in events if e.get("event") == "done"]
+    if not done or "selected_step" not in done[-1]:
+        raise ValueError(
+            f"cannot adopt {source}: {logs[0].name} has no 'done' event with "
+            "the selected step (an unfinished run)"
+        )
+    # Wall time from the log's per-interval rates (an interval holds its steps
+    # and any validation run in it; start-up is not counted).
+    prev, step_s = 0, 0.0
+    for e in events:
+        if e.get("event") == "train" and e.get("steps_per_s"):
+            step_s += (e["step"] - prev) / e["steps_per_s"]
+            prev = e["step"]
+    tmp = run_dir.with_name(run_dir.name + ".adopting")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(
+        source, tmp / "policy_best", ignore=shutil.ignore_patterns("*.jsonl", "COMMAND")
+    )
+    shutil.copyfile(logs[0], tmp / "log.jsonl")
+    summary = {
+        "step": int(done[-1]["step"]),
+        "selected_step": int(done[-1]["selected_step"]),
+        "wall_s": step_s,
+        "wall_s_source": "summed from the adopted log's per-interval rates",
+        "adopted_from": str(source),
+        "overrides": list(overrides),
+    }
+    _write_json(tmp / "train_summary.json", summary)
+    run_dir.parent.mkdir(parents=True, exist_ok=True)
+    if run_dir.exists():
+        raise ValueError(f"cannot adopt {source}: {run_dir} exists already")
+    tmp.replace(run_dir)
+    return summary
+
+
 def run_ablation(
     table: Table | str,
     workdir: str | pathlib.Path,
@@ -365,6 +466,7 @@ def run_ablation(
     cost_seconds: float = 2.0,
     report_only: bool = False,
     progress: bool = True,
+    adopt: Mapping[tuple[str, int], str | pathlib.Path] | None = None,
 ) -> dict[str, Any]:
     """Trains, evaluates and tabulates one ablation table (resumable).
 
@@ -384,6 +486,9 @@ def run_ablation(
         counts only, no FLOPs or plans/s).
       report_only: tabulate what exists, train and evaluate nothing.
       progress: progress bars.
+      adopt: `(variant, seed) -> exported run` used as that cell's training
+        instead of training it (`adopt_run`: the run's config must be the
+        cell's); ignored for a cell that is already trained.
 
     Returns:
       The `summarize` output plus `meta` (settings and CPU time spent).
@@ -404,6 +509,10 @@ def run_ablation(
         )
     if table.reference not in names:
         names.insert(0, table.reference)
+    adopt = dict(adopt or {})
+    stray = [c for c in adopt if c[0] not in names or c[1] not in seeds]
+    if stray:
+        raise ValueError(f"adopted cells {stray} are not in this study")
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     shared = list(overrides) + ([f"train.num_steps={steps}"] if steps else [])
@@ -411,15 +520,17 @@ def run_ablation(
     runs: dict[str, dict[int, dict[str, Any]]] = {}
     costs: dict[str, dict[str, Any]] = {}
     spent = {"train_s": 0.0, "eval_s": 0.0, "cost_s": 0.0}
+    adopted: list[str] = []
     for name in names:
         vdir = workdir / _slug(name)
         cost_file = vdir / "cost.json"
         runs[name] = {}
         for seed in seeds:
             rdir = vdir / f"seed{seed}"
-            sets = [*shared, *table.variants[name], f"train.seed={seed}"]
-            cfg = _config.load_config(config, sets)
+            sets, cfg = _run_config(table, name, seed, config, shared)
             summary_file = rdir / "train_summary.json"
+            if not summary_file.exists() and (name, seed) in adopt and not report_only:
+                adopt_run(adopt[(name, seed)], rdir, cfg, sets)
             if not summary_file.exists():
                 if report_only:
                     continue
@@ -430,6 +541,8 @@ def run_ablation(
                 _write_json(summary_file, summary)
             summary = json.loads(summary_file.read_text())
             spent["train_s"] += float(summary.get("wall_s") or 0.0)
+            if summary.get("adopted_from"):
+                adopted.append(f"{name}/seed{seed} <- {summary['adopted_from']}")
             record: dict[str, Any] = {
                 "eval": {},
                 "open_loop": _selected_open_loop(rdir, summary),
@@ -493,6 +606,10 @@ def run_ablation(
         f"{spent['eval_s'] / 3600:.2f} h, cost {spent['cost_s'] / 60:.1f} min",
         "machine": f"jax {jax.__version__}, {jax.devices()[0].platform}",
     }
+    if adopted:
+        out["meta"]["adopted runs (trained before with the same config)"] = "; ".join(
+            adopted
+        )
     md = table_markdown(out, table, out["meta"])
     (workdir / "table.md").write_text(md)
     _write_json(workdir / "table.json", out)
@@ -534,8 +651,28 @@ def build_parser(
     ap.add_argument("--agents", choices=["idm", "log", "both"], default="both")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument(
+        "--adopt",
+        action="append",
+        default=[],
+        metavar="VARIANT:SEED=DIR",
+        help="use an exported run trained with exactly this cell's config "
+        "(e.g. CarPLAN:0=checkpoints/carplan_cpu) instead of training it",
+    )
     ap.add_argument("--quiet", action="store_true")
     return ap
+
+
+def parse_adopt(items: Sequence[str]) -> dict[tuple[str, int], str]:
+    """`['CarPLAN:0=DIR', ...]` -> `{('CarPLAN', 0): 'DIR'}`."""
+    out = {}
+    for item in items:
+        cell, sep, path = item.partition("=")
+        name, colon, seed = cell.rpartition(":")
+        if not (sep and colon and name and path and seed.strip().isdigit()):
+            raise ValueError(f"--adopt wants VARIANT:SEED=DIR, got {item!r}")
+        out[(name, int(seed))] = path
+    return out
 
 
 def main(args: argparse.Namespace) -> int:
@@ -554,6 +691,7 @@ def main(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         report_only=args.report_only,
         progress=not args.quiet,
+        adopt=parse_adopt(args.adopt),
     )
     print(pathlib.Path(args.workdir, "table.md").read_text())
     return 0 if out["modes"] else 1

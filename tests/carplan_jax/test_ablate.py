@@ -8,6 +8,7 @@ import pathlib
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -161,6 +162,81 @@ def _study_kwargs(tmp_path: pathlib.Path) -> dict:
         cost_seconds=0.0,
         progress=False,
     )
+
+
+def _exported_run(path: pathlib.Path, cfg, *, done: bool = True) -> pathlib.Path:
+    """A finished, exported `carplan train` run of `cfg` (real tiny params)."""
+    from carplan_jax import checkpointing, policy  # noqa: PLC0415
+
+    params = policy.init_train(jax.random.key(3), cfg)
+    checkpointing.export_policy(params, path, train.config_to_dict(cfg))
+    events = [
+        {"step": 2, "event": "train", "steps_per_s": 0.5},
+        {"step": 4, "event": "train", "steps_per_s": 1.0},
+        {"step": 4, "event": "val", "val/ade": 1.5, "val/fde": 4.0},
+    ]
+    if done:
+        events.append({"step": 4, "event": "done", "selected_step": 4})
+    (path / "train_log.jsonl").write_text("\n".join(json.dumps(e) for e in events))
+    return path
+
+
+def test_an_adopted_run_is_used_as_the_cell_and_must_match_its_config(
+    tmp_path, monkeypatch
+):
+    from carplan_jax import checkpointing  # noqa: PLC0415
+
+    kwargs = dict(_study_kwargs(tmp_path), agents=(), variants=["CarPLAN"])
+    sets = [*kwargs["overrides"], "train.num_steps=1"]
+    cell = lambda name: config.load_config(  # noqa: E731
+        "tiny", [*sets, *ablate.TABLES["A"].variants[name], "train.seed=0"]
+    )
+    src = _exported_run(tmp_path / "carplan_run", cell("CarPLAN"))
+
+    def boom(*a, **k):
+        raise AssertionError("trained a cell that was adopted")
+
+    monkeypatch.setattr(train, "train", boom)
+    work = tmp_path / "study"
+    # The Baseline cell has another model: adopting the run there is refused,
+    # naming the keys, and leaves nothing behind.
+    with pytest.raises(ValueError, match="model.use_dpe"):
+        ablate.run_ablation(
+            "A", work, adopt={("Baseline", 0): src}, **{**kwargs, "variants": []}
+        )
+    assert not (work / "baseline" / "seed0").exists()
+    with pytest.raises(ValueError, match="not in this study"):
+        ablate.run_ablation("A", work, adopt={("CarPLAN", 5): src}, **kwargs)
+    # Baseline trains (stand-in: its summary exists), CarPLAN is adopted.
+    base = work / "baseline" / "seed0"
+    base.mkdir(parents=True)
+    (base / "train_summary.json").write_text(json.dumps({"step": 1, "wall_s": 2.0}))
+    out = ablate.run_ablation("A", work, adopt={("CarPLAN", 0): src}, **kwargs)
+    run = work / "carplan" / "seed0"
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["step"] == 4 and summary["selected_step"] == 4
+    assert summary["adopted_from"] == str(src.absolute())
+    assert summary["wall_s"] == pytest.approx(2 / 0.5 + 2 / 1.0)
+    assert out["open_loop"]["CarPLAN"]["val/ade"]["mean"] == pytest.approx(1.5)
+    meta = out["meta"]
+    assert (
+        "CarPLAN/seed0 <- "
+        in meta["adopted runs (trained before with the same config)"]
+    )
+    assert meta["CPU time"].startswith("train 0.00 h")
+    got, _ = checkpointing.load_policy(run / "policy_best")
+    want, _ = checkpointing.load_policy(src)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert (src / "train_log.jsonl").exists()  # the source is left as it was
+    # Unfinished runs (no `done` event) and malformed flags are refused.
+    half = _exported_run(tmp_path / "half", cell("CarPLAN"), done=False)
+    with pytest.raises(ValueError, match="unfinished"):
+        ablate.adopt_run(half, tmp_path / "cell", cell("CarPLAN"))
+    assert ablate.parse_adopt(["+DPE:2=runs/x"]) == {("+DPE", 2): "runs/x"}
+    for bad in ("CarPLAN=runs/x", "CarPLAN:a=runs/x", "CarPLAN:0="):
+        with pytest.raises(ValueError, match="VARIANT:SEED=DIR"):
+            ablate.parse_adopt([bad])
 
 
 @pytest.mark.slow
