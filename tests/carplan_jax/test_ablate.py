@@ -207,10 +207,14 @@ def test_an_adopted_run_is_used_as_the_cell_and_must_match_its_config(
     assert not (work / "baseline" / "seed0").exists()
     with pytest.raises(ValueError, match="not in this study"):
         ablate.run_ablation("A", work, adopt={("CarPLAN", 5): src}, **kwargs)
-    # Baseline trains (stand-in: its summary exists), CarPLAN is adopted.
+    # Baseline trains (stand-in: its summary exists), CarPLAN is adopted; the
+    # cost figures are stand-ins too (they are not what this test is about).
     base = work / "baseline" / "seed0"
     base.mkdir(parents=True)
     (base / "train_summary.json").write_text(json.dumps({"step": 1, "wall_s": 2.0}))
+    for slug in ("baseline", "carplan"):
+        (work / slug).mkdir(exist_ok=True)
+        (work / slug / "cost.json").write_text(json.dumps({"policy_params": 1}))
     out = ablate.run_ablation("A", work, adopt={("CarPLAN", 0): src}, **kwargs)
     run = work / "carplan" / "seed0"
     summary = json.loads((run / "train_summary.json").read_text())
