@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from waymax_lite import evaluation, nuplan, results
+from waymax_lite.compare import paired_bootstrap
 
 __all__ = [
     "TABLES",
@@ -103,55 +104,6 @@ OPEN_LOOP_KEYS = ("val/ade", "val/fde")
 def _slug(name: str) -> str:
     keep = [c if c.isalnum() else "_" for c in name.replace("+", "plus_")]
     return "".join(keep).strip("_").lower() or "variant"
-
-
-def paired_bootstrap(
-    values: np.ndarray,
-    reference: np.ndarray,
-    *,
-    num_samples: int = 2000,
-    seed: int = 0,
-    level: float = 0.95,
-) -> dict[str, float]:
-    """Difference of means `values - reference` with a paired bootstrap interval.
-
-    Each bootstrap draw resamples the scenes (the same draw for both: paired) and,
-    independently per arm, the seeds; the statistic is the difference of the
-    seed-averaged scene means. With one seed per arm it is the plain paired
-    bootstrap over scenes.
-
-    Args:
-      values, reference: `(S, N)` per-seed, per-scene values over the same N
-        scenes in the same order (S may differ between the two).
-      num_samples: bootstrap draws.
-      seed: numpy seed of the draws (the interval is deterministic).
-      level: coverage of the percentile interval.
-
-    Returns:
-      `{'diff', 'lo', 'hi'}` in the units of the inputs.
-    """
-    v = np.atleast_2d(np.asarray(values, np.float64))
-    r = np.atleast_2d(np.asarray(reference, np.float64))
-    if v.shape[1] != r.shape[1]:
-        raise ValueError(f"scene counts differ: {v.shape[1]} vs {r.shape[1]}")
-    n = v.shape[1]
-    rng = np.random.default_rng(seed)
-
-    def seed_weights(s: int) -> np.ndarray:
-        if s == 1:
-            return np.ones((num_samples, 1))
-        return rng.multinomial(s, np.full(s, 1.0 / s), size=num_samples) / s
-
-    per_scene = seed_weights(v.shape[0]) @ v - seed_weights(r.shape[0]) @ r
-    idx = rng.integers(0, n, size=(num_samples, n))
-    draws = np.take_along_axis(per_scene, idx, axis=1).mean(axis=1)
-    alpha = (1.0 - level) / 2.0
-    lo, hi = np.quantile(draws, [alpha, 1.0 - alpha])
-    return {
-        "diff": float(v.mean(0).mean() - r.mean(0).mean()),
-        "lo": float(lo),
-        "hi": float(hi),
-    }
 
 
 def _per_scene(payload: Mapping[str, Any], key: str) -> tuple[list[str], np.ndarray]:

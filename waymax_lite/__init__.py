@@ -4,7 +4,8 @@ Modules (import them, not names): `datatypes` (the state pytrees), `geometry`,
 `config` (dataset capacities), `io` (WOMD readers without TensorFlow, shards),
 `dynamics`, `simulator` (reset/step), `agents` (sim agents and SDC actors),
 `metrics`, `evaluation` (LatentDriver episode aggregation), `nuplan` (nuPlan's
-closed-loop score), `rollout` (the scan),
+closed-loop score), `compare` (paired differences of two evaluations),
+`rollout` (the scan),
 `runner` (batched evaluation), `results` (the results files of both eval
 commands), `controller` (plan tracking), `viz` (pictures),
 `synthetic` (the embedded procedural dataset, imported on demand).
@@ -12,6 +13,7 @@ commands), `controller` (plan tracking), `viz` (pictures),
 
 from waymax_lite import (
     agents,
+    compare,
     config,
     controller,
     datatypes,
@@ -49,6 +51,7 @@ __all__ = [
     "Trajectory",
     "TrajectoryUpdate",
     "agents",
+    "compare",
     "config",
     "controller",
     "datatypes",

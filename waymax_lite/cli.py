@@ -1,4 +1,5 @@
-"""`waymax-lite` command line: evaluate built-in SDC policies, render scenarios.
+"""`waymax-lite` command line: evaluate built-in SDC policies, render scenarios,
+compare two evaluations.
 
   waymax-lite eval --data synthetic-val --num 100 --policies log,stationary \
       --agents idm --out results.json
@@ -7,6 +8,7 @@
   waymax-lite eval --data '/data/womd/validation_tfexample.tfrecord-*' --agents log
   waymax-lite render --data synthetic-val --index 3 --out scene.png
   waymax-lite render --data FILE --index 0 --rollout constant_velocity --out ep.gif
+  waymax-lite compare new/results.json ref/results.json --run baseline --ref-run CarPLAN
 """
 
 from __future__ import annotations
@@ -240,7 +242,42 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rd.add_argument("--out", required=True)
     rd.set_defaults(func=cmd_render)
+    cp = sub.add_parser(
+        "compare",
+        help="paired differences of two results files on the same scenes (95 % CI)",
+    )
+    cp.add_argument("new", help="results JSON (waymax-lite eval / carplan eval)")
+    cp.add_argument("reference", help="results JSON the differences are taken to")
+    cp.add_argument("--run", default=None, help="run name in NEW (default: all)")
+    cp.add_argument(
+        "--ref-run", default=None, help="run name in REFERENCE (default: the same)"
+    )
+    cp.add_argument("--samples", type=int, default=2000, help="bootstrap draws")
+    cp.add_argument("--out", default=None, help="also write the rows as JSON here")
+    cp.set_defaults(func=cmd_compare)
     return parser
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """`waymax-lite compare`: paired bootstrap differences of two results files."""
+    import json  # noqa: PLC0415
+
+    from waymax_lite import compare, results  # noqa: PLC0415
+
+    rows = compare.compare_results(
+        results.read_results(args.new),
+        results.read_results(args.reference),
+        run=args.run,
+        ref_run=args.ref_run,
+        num_samples=args.samples,
+    )
+    print(compare.compare_markdown(rows))
+    if args.out:
+        out = pathlib.Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(rows, indent=1))
+        print(f"wrote {out}")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
