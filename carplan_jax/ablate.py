@@ -20,10 +20,12 @@ The budget per run is therefore equal by construction. Layout:
 
 A killed study resumes: a finished training (`train_summary.json`) or
 evaluation file is never recomputed, an unfinished training resumes from its
-last checkpoint. A run trained before, with exactly the cell's config (an
-exported `carplan train` run: `config.json`, `params/`, its `train_log.jsonl`),
-can be adopted as that cell instead of being trained again (`adopt_run`; any
-config difference is an error naming the keys). Differences to the table's
+last checkpoint. Cells run seed by seed (every variant at seed 0, then at seed
+1, ...), so a study stopped part-way still compares every variant. A run
+trained before with exactly the cell's config (an exported `carplan train` run:
+`config.json`, `params/`, its `train_log.jsonl`) can be adopted as that cell
+instead of being trained again (`adopt_run`; any config difference is an error
+naming the keys). Differences to the table's
 reference variant come with a 95 % paired bootstrap interval over scenes
 (seeds resampled too, see `paired_bootstrap`), so the verdict reflects both
 scene and training noise.
@@ -469,68 +471,78 @@ def run_ablation(
     workdir.mkdir(parents=True, exist_ok=True)
     shared = list(overrides) + ([f"train.num_steps={steps}"] if steps else [])
     scenarios: list | None = None
-    runs: dict[str, dict[int, dict[str, Any]]] = {}
     costs: dict[str, dict[str, Any]] = {}
     spent = {"train_s": 0.0, "eval_s": 0.0, "cost_s": 0.0}
     adopted: list[str] = []
+
+    def cell(name: str, seed: int) -> dict[str, Any] | None:
+        """Trains (or adopts) and evaluates one variant x seed; None if absent."""
+        nonlocal scenarios
+        rdir = workdir / _slug(name) / f"seed{seed}"
+        sets, cfg = _run_config(table, name, seed, config, shared)
+        summary_file = rdir / "train_summary.json"
+        if not summary_file.exists() and (name, seed) in adopt and not report_only:
+            adopt_run(adopt[(name, seed)], rdir, cfg, sets)
+        if not summary_file.exists():
+            if report_only:
+                return None
+            summary = train.train(cfg, rdir, progress=progress)
+            if "selected_step" not in summary:  # no closed-loop selection
+                _, summary["selected_step"] = train.export_selected_policy(rdir)
+            summary["overrides"] = sets
+            _write_json(summary_file, summary)
+        summary = json.loads(summary_file.read_text())
+        spent["train_s"] += float(summary.get("wall_s") or 0.0)
+        if summary.get("adopted_from"):
+            adopted.append(f"{name}/seed{seed} <- {summary['adopted_from']}")
+        record: dict[str, Any] = {
+            "eval": {},
+            "open_loop": _selected_open_loop(rdir, summary),
+        }
+        for mode in agents:
+            eval_file = rdir / f"eval_{mode}.json"
+            if not eval_file.exists():
+                if report_only:
+                    continue
+                if scenarios is None:
+                    from waymax_lite import cli as wl_cli  # noqa: PLC0415
+
+                    scenarios = list(wl_cli.iter_scenarios(data, num))
+                params, ecfg = evaluate.load_checkpoint(rdir / "policy_best")
+                res = evaluate.evaluate_carplan(
+                    params,
+                    ecfg,
+                    scenarios,
+                    agents=mode,
+                    batch_size=batch_size,
+                    progress=progress,
+                    total=len(scenarios),
+                    description=f"{name}/seed{seed}/{mode}",
+                )
+                payload = results.results_payload(
+                    [results.run_record(name, mode, res)],
+                    command="carplan ablate",
+                    data=data,
+                    num=num,
+                    meta={"variant": name, "seed": seed, "overrides": sets},
+                )
+                _write_json(eval_file, payload)
+            payload = json.loads(eval_file.read_text())
+            spent["eval_s"] += float(payload["runs"][0]["seconds"])
+            record["eval"][mode] = payload
+        return record
+
+    # Seed-major: a study stopped part-way has every variant at its first seeds
+    # (a comparable table) rather than every seed of its first variants.
+    runs: dict[str, dict[int, dict[str, Any]]] = {name: {} for name in names}
+    for seed in seeds:
+        for name in names:
+            record = cell(name, seed)
+            if record is not None:
+                runs[name][seed] = record
     for name in names:
         vdir = workdir / _slug(name)
         cost_file = vdir / "cost.json"
-        runs[name] = {}
-        for seed in seeds:
-            rdir = vdir / f"seed{seed}"
-            sets, cfg = _run_config(table, name, seed, config, shared)
-            summary_file = rdir / "train_summary.json"
-            if not summary_file.exists() and (name, seed) in adopt and not report_only:
-                adopt_run(adopt[(name, seed)], rdir, cfg, sets)
-            if not summary_file.exists():
-                if report_only:
-                    continue
-                summary = train.train(cfg, rdir, progress=progress)
-                if "selected_step" not in summary:  # no closed-loop selection
-                    _, summary["selected_step"] = train.export_selected_policy(rdir)
-                summary["overrides"] = sets
-                _write_json(summary_file, summary)
-            summary = json.loads(summary_file.read_text())
-            spent["train_s"] += float(summary.get("wall_s") or 0.0)
-            if summary.get("adopted_from"):
-                adopted.append(f"{name}/seed{seed} <- {summary['adopted_from']}")
-            record: dict[str, Any] = {
-                "eval": {},
-                "open_loop": _selected_open_loop(rdir, summary),
-            }
-            for mode in agents:
-                eval_file = rdir / f"eval_{mode}.json"
-                if not eval_file.exists():
-                    if report_only:
-                        continue
-                    if scenarios is None:
-                        from waymax_lite import cli as wl_cli  # noqa: PLC0415
-
-                        scenarios = list(wl_cli.iter_scenarios(data, num))
-                    params, ecfg = evaluate.load_checkpoint(rdir / "policy_best")
-                    res = evaluate.evaluate_carplan(
-                        params,
-                        ecfg,
-                        scenarios,
-                        agents=mode,
-                        batch_size=batch_size,
-                        progress=progress,
-                        total=len(scenarios),
-                        description=f"{name}/seed{seed}/{mode}",
-                    )
-                    payload = results.results_payload(
-                        [results.run_record(name, mode, res)],
-                        command="carplan ablate",
-                        data=data,
-                        num=num,
-                        meta={"variant": name, "seed": seed, "overrides": sets},
-                    )
-                    _write_json(eval_file, payload)
-                payload = json.loads(eval_file.read_text())
-                spent["eval_s"] += float(payload["runs"][0]["seconds"])
-                record["eval"][mode] = payload
-            runs[name][seed] = record
         if not cost_file.exists() and not report_only:
             t0 = time.perf_counter()
             cfg = _config.load_config(config, [*shared, *table.variants[name]])

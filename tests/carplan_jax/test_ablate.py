@@ -164,6 +164,27 @@ def _study_kwargs(tmp_path: pathlib.Path) -> dict:
     )
 
 
+def test_cells_run_seed_by_seed(tmp_path, monkeypatch):
+    calls = []
+
+    def fake_train(cfg, workdir, progress=True):
+        calls.append((bool(cfg.model.use_dpe), cfg.train.seed))
+        workdir.mkdir(parents=True)
+        return {"step": 1, "selected_step": 1, "wall_s": 1.0}
+
+    monkeypatch.setattr(train, "train", fake_train)
+    work = tmp_path / "study"
+    for slug in ("baseline", "carplan"):
+        (work / slug).mkdir(parents=True)
+        (work / slug / "cost.json").write_text(json.dumps({"policy_params": 1}))
+    kwargs = dict(_study_kwargs(tmp_path), agents=(), seeds=(0, 1))
+    ablate.run_ablation("A", work, **kwargs)
+    # Every variant at seed 0 before any at seed 1 (Baseline has no DPE).
+    assert calls == [(False, 0), (True, 0), (False, 1), (True, 1)]
+    ablate.run_ablation("A", work, **kwargs)  # finished cells are not retrained
+    assert len(calls) == 4
+
+
 def _exported_run(path: pathlib.Path, cfg, *, done: bool = True) -> pathlib.Path:
     """A finished, exported `carplan train` run of `cfg` (real tiny params)."""
     from carplan_jax import checkpointing, policy  # noqa: PLC0415
