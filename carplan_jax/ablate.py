@@ -382,10 +382,17 @@ def adopt_run(
         if e.get("event") == "train" and e.get("steps_per_s"):
             step_s += (e["step"] - prev) / e["steps_per_s"]
             prev = e["step"]
+    if run_dir.exists():
+        raise ValueError(
+            f"cannot adopt {source}: {run_dir} exists already (a run trained there?)"
+        )
     tmp = run_dir.with_name(run_dir.name + ".adopting")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(
-        source, tmp / "policy_best", ignore=shutil.ignore_patterns("*.jsonl", "COMMAND")
+        source,
+        tmp / "policy_best",
+        # Not the log (copied below) nor a `carplan eval` output kept beside it.
+        ignore=shutil.ignore_patterns("*.jsonl", "COMMAND", "eval"),
     )
     shutil.copyfile(logs[0], tmp / "log.jsonl")
     summary = {
@@ -398,8 +405,6 @@ def adopt_run(
     }
     _write_json(tmp / "train_summary.json", summary)
     run_dir.parent.mkdir(parents=True, exist_ok=True)
-    if run_dir.exists():
-        raise ValueError(f"cannot adopt {source}: {run_dir} exists already")
     tmp.replace(run_dir)
     return summary
 

@@ -213,6 +213,8 @@ def test_an_adopted_run_is_used_as_the_cell_and_must_match_its_config(
         "tiny", [*sets, *ablate.TABLES["A"].variants[name], "train.seed=0"]
     )
     src = _exported_run(tmp_path / "carplan_run", cell("CarPLAN"))
+    (src / "eval").mkdir()  # a `carplan eval` output kept beside the export
+    (src / "eval" / "results.json").write_text("{}")
 
     def boom(*a, **k):
         raise AssertionError("trained a cell that was adopted")
@@ -253,8 +255,11 @@ def test_an_adopted_run_is_used_as_the_cell_and_must_match_its_config(
     want, _ = checkpointing.load_policy(src)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(a, b)
+    assert not (run / "policy_best" / "eval").exists()
     assert (src / "train_log.jsonl").exists()  # the source is left as it was
     # Unfinished runs (no `done` event) and malformed flags are refused.
+    with pytest.raises(ValueError, match="exists already"):
+        ablate.adopt_run(src, run, cell("CarPLAN"))
     half = _exported_run(tmp_path / "half", cell("CarPLAN"), done=False)
     with pytest.raises(ValueError, match="unfinished"):
         ablate.adopt_run(half, tmp_path / "cell", cell("CarPLAN"))
