@@ -25,10 +25,9 @@ last checkpoint. Cells run seed by seed (every variant at seed 0, then at seed
 trained before with exactly the cell's config (an exported `carplan train` run:
 `config.json`, `params/`, its `train_log.jsonl`) can be adopted as that cell
 instead of being trained again (`adopt_run`; any config difference is an error
-naming the keys). Differences to the table's
-reference variant come with a 95 % paired bootstrap interval over scenes
-(seeds resampled too, see `paired_bootstrap`), so the verdict reflects both
-scene and training noise.
+naming the keys). Differences to the table's reference variant come with a
+95 % paired bootstrap interval over scenes (seeds resampled too, see
+`paired_bootstrap`), so the verdict reflects both scene and training noise.
 """
 
 from __future__ import annotations
