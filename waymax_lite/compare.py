@@ -111,13 +111,14 @@ def paired_runs(
     return pairs
 
 
-def _aligned(a: Mapping[str, Any], b: Mapping[str, Any], key: str):
-    """Per-scene values of `key` in both records, in the reference's order."""
-    pa, pb = a["per_scenario"], b["per_scenario"]
-    if key not in pa or key not in pb:
-        return None
-    ids_a = [str(s) for s in pa[results.SCENARIO_ID_KEY]]
-    ids_b = [str(s) for s in pb[results.SCENARIO_ID_KEY]]
+def _scene_order(a: Mapping[str, Any], b: Mapping[str, Any]) -> list[int]:
+    """Indices that put `a`'s per-scene values in `b`'s scenario order.
+
+    Raises:
+      ValueError: the two records cover other scenes.
+    """
+    ids_a = [str(s) for s in a["per_scenario"][results.SCENARIO_ID_KEY]]
+    ids_b = [str(s) for s in b["per_scenario"][results.SCENARIO_ID_KEY]]
     if sorted(ids_a) != sorted(ids_b):
         only_a, only_b = set(ids_a) - set(ids_b), set(ids_b) - set(ids_a)
         raise ValueError(
@@ -127,11 +128,7 @@ def _aligned(a: Mapping[str, Any], b: Mapping[str, Any], key: str):
             "comparison needs the same scenarios"
         )
     where = {s: i for i, s in enumerate(ids_a)}
-    order = [where[s] for s in ids_b]
-    return (
-        np.asarray(pa[key], np.float64)[order],
-        np.asarray(pb[key], np.float64),
-    )
+    return [where[s] for s in ids_b]
 
 
 def compare_results(
@@ -168,14 +165,14 @@ def compare_results(
         )
     out = []
     for a, b in pairs:
+        order = _scene_order(a, b)
+        pa, pb = a["per_scenario"], b["per_scenario"]
         deltas: dict[str, dict[str, float]] = {}
-        scenes = None
         for key in keys:
-            got = _aligned(a, b, key)
-            if got is None:
+            if key not in pa or key not in pb:
                 continue
-            va, vb = (100.0 * x for x in got)
-            scenes = len(vb)
+            va = 100.0 * np.asarray(pa[key], np.float64)[order]
+            vb = 100.0 * np.asarray(pb[key], np.float64)
             d = paired_bootstrap(va, vb, num_samples=num_samples, seed=seed)
             deltas[key] = {**d, "new": float(va.mean()), "reference": float(vb.mean())}
         out.append(
@@ -183,7 +180,7 @@ def compare_results(
                 "new": a["label"],
                 "reference": b["label"],
                 "agents": a["agents"],
-                "scenes": scenes,
+                "scenes": len(order),
                 "deltas": deltas,
             }
         )

@@ -33,6 +33,10 @@ def _payload(*records):
     return results.results_payload(list(records), command="test", data="synthetic-val")
 
 
+def _interval(delta):
+    return [delta[k] for k in ("diff", "lo", "hi")]
+
+
 def _values(rng, n):
     ar = rng.uniform(0.0, 1.0, n)
     off = (rng.uniform(size=n) < 0.1).astype(float)
@@ -92,24 +96,8 @@ def test_runs_pair_by_mode_and_name_and_scenes_align_by_id():
         d = r["deltas"]
         assert r["scenes"] == 50
         # +0.1 on every scene (x100 = +10), aligned by id despite the shuffle.
-        assert d["AR[95:75]"] == pytest.approx(
-            {
-                "diff": 10.0,
-                "lo": 10.0,
-                "hi": 10.0,
-                "new": d["AR[95:75]"]["new"],
-                "reference": d["AR[95:75]"]["reference"],
-            }
-        )
-        assert d["OR"] == pytest.approx(
-            {
-                "diff": 0.0,
-                "lo": 0.0,
-                "hi": 0.0,
-                "new": d["OR"]["new"],
-                "reference": d["OR"]["reference"],
-            }
-        )
+        assert _interval(d["AR[95:75]"]) == pytest.approx([10.0, 10.0, 10.0])
+        assert _interval(d["OR"]) == pytest.approx([0.0, 0.0, 0.0])
     md = compare.compare_markdown(rows)
     assert (
         "| baseline (reactive) | CarPLAN (reactive) | 50 | +10.00 [+10.00, +10.00] |"
