@@ -74,6 +74,24 @@ class FourierEmbedding(nn.Module):
         return Dense(self.dim)(nn.relu(LayerNorm()(h)))
 
 
+class _ComposedDense(nn.Module):
+    """`Dense(features)` applied to `a @ w_in + b_in`, computed as one matmul of `a`.
+
+    Holds the params of a plain `Dense(features)` over `w_in`'s output width (same
+    names, shapes and init, so checkpoints are unchanged) and returns
+    `(a @ w_in + b_in) @ kernel + bias` as `a @ (w_in @ kernel) + (b_in @ kernel +
+    bias)`: the same function, with the per-row matmul over `a`'s narrower width.
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, a, w_in, b_in):
+        kernel = self.param("kernel", dense_init, (w_in.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return a @ (w_in @ kernel) + (b_in @ kernel + bias)
+
+
 class PointsEncoder(nn.Module):
     """PointNet over a set of points with masked max-pooling (LN for BN).
 
@@ -88,12 +106,17 @@ class PointsEncoder(nn.Module):
     @nn.compact
     def __call__(self, x, mask):  # (..., P, C), (..., P) -> (..., D)
         h1 = self.hidden
-        h = Dense(h1)(x)
-        h = Dense(2 * h1)(nn.relu(LayerNorm()(h)))
+        a = nn.relu(LayerNorm()(Dense(h1)(x)))
+        expand = Dense(2 * h1)
+        h = expand(a)
         pooled = masked_max(h, mask)
         # Dense([h ; pooled]) computed as Dense(h) + Dense'(pooled): the same
         # function, but the pooled half runs once per set instead of per point.
-        h = Dense(2 * h1, name="point_proj")(h)
+        # Dense(h) follows the linear `expand` directly, so it is applied to `a`
+        # through the product of the two kernels: half the per-point multiply-adds
+        # of the most expensive layer of the train step (it encodes every map point).
+        w = expand.variables["params"]
+        h = _ComposedDense(2 * h1, name="point_proj")(a, w["kernel"], w["bias"])
         h = h + Dense(2 * h1, use_bias=False, name="pool_proj")(pooled)[..., None, :]
         h = Dense(self.dim)(nn.relu(LayerNorm()(h)))
         return masked_max(h, mask)

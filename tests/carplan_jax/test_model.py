@@ -9,7 +9,7 @@ import pytest
 
 from carplan_jax import features as F
 from carplan_jax import policy as P
-from carplan_jax.model import moe
+from carplan_jax.model import layers, moe
 
 
 @pytest.fixture(scope="module")
@@ -92,6 +92,55 @@ def test_empty_scene_no_nan(plan_fn, tiny_params, tiny_cfg):
         assert bool(jnp.isfinite(jnp.asarray(x, jnp.float32)).all())
     assert not bool(out.has_reference)
     np.testing.assert_allclose(P.select(out), out.ref_free)
+
+
+@pytest.mark.parametrize("batch", [(), (3,), (2, 3)])
+def test_points_encoder_is_the_concat_pointnet(batch):
+    """The composed per-point projection is PLUTO's PointNet written out: Dense
+    -> LN -> ReLU -> Dense, masked max, Dense of [point ; pooled] -> LN -> ReLU
+    -> Dense, masked max (same params, same values; gradients too)."""
+    ks = jax.random.split(jax.random.key(0), 4)
+    x = 3.0 * jax.random.normal(ks[0], (*batch, 6, 7, 5))
+    mask = jax.random.bernoulli(ks[1], 0.6, (*batch, 6, 7)).at[..., 0, :].set(False)
+    enc = layers.PointsEncoder(16, hidden=8)
+    params = enc.init(ks[2], x, mask)["params"]
+    # Non-zero biases and LN params, so every term is exercised.
+    leaves, tree = jax.tree.flatten(params)
+    noise = jax.random.split(ks[3], len(leaves))
+    params = jax.tree.unflatten(
+        tree,
+        [
+            a + 0.3 * jax.random.normal(k, a.shape)
+            for a, k in zip(leaves, noise, strict=True)
+        ],
+    )
+
+    def ln(h, p):
+        mu = h.mean(-1, keepdims=True)
+        var = ((h - mu) ** 2).mean(-1, keepdims=True)
+        return (h - mu) / jnp.sqrt(var + layers.LN_EPS) * p["scale"] + p["bias"]
+
+    def pool(h):
+        m = mask[..., None]
+        out = jnp.where(m, h, -jnp.inf).max(-2)
+        return jnp.where(m.any(-2), out, 0.0)
+
+    def reference(p):
+        lin = lambda h, q: h @ q["kernel"] + q.get("bias", 0.0)  # noqa: E731
+        h = lin(jax.nn.relu(ln(lin(x, p["Dense_0"]), p["LayerNorm_0"])), p["Dense_1"])
+        pooled = jnp.broadcast_to(pool(h)[..., None, :], h.shape)
+        w = jnp.concatenate([p["point_proj"]["kernel"], p["pool_proj"]["kernel"]], 0)
+        h = jnp.concatenate([h, pooled], -1) @ w + p["point_proj"]["bias"]
+        return pool(lin(jax.nn.relu(ln(h, p["LayerNorm_1"])), p["Dense_2"]))
+
+    got = enc.apply({"params": params}, x, mask)
+    want = reference(params)
+    assert got.shape == (*batch, 6, 16)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(got[..., 0, :]).max()) == 0.0  # an all-padded set gives 0
+    g_got = jax.grad(lambda p: (enc.apply({"params": p}, x, mask) ** 2).sum())(params)
+    g_want = jax.grad(lambda p: (reference(p) ** 2).sum())(params)
+    _close(g_got, g_want, atol=1e-3)
 
 
 def test_route_top_k():
