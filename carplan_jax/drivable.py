@@ -42,8 +42,11 @@ def signed_distance(
     Returns:
       `(..., Q)` distances; -inf where there is no valid edge sample.
     """
-    rel = points[..., :, None, :] - edge_xy[..., None, :, :]  # (..., Q, E, 2)
-    d2 = jnp.where(edge_valid[..., None, :], jnp.sum(rel**2, -1), jnp.inf)
+    # x^2 + y^2 written out: the same values as a sum over the last axis, but
+    # XLA:CPU ran that size-2 reduction as one of the train step's slowest ops.
+    dx = points[..., :, None, 0] - edge_xy[..., None, :, 0]  # (..., Q, E)
+    dy = points[..., :, None, 1] - edge_xy[..., None, :, 1]
+    d2 = jnp.where(edge_valid[..., None, :], dx * dx + dy * dy, jnp.inf)
     i = jnp.argmin(d2, -1)  # (..., Q)
     take = lambda a: jnp.take_along_axis(a, i[..., None], -2)  # (..., Q, 2)
     r = points - take(edge_xy)

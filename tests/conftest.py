@@ -60,6 +60,24 @@ def _require(path: pathlib.Path) -> pathlib.Path:
     pytest.skip(f"real WOMD file {path} not found (../shared is absent in this clone)")
 
 
+@pytest.fixture
+def xla_optimized(monkeypatch):
+    """XLA's optimisation passes on for one test (and the processes it starts).
+
+    For tests whose programs run long enough that optimising them pays (the
+    suite default skips the passes): unoptimised, a data audit's metric kernels
+    run about 12x slower. Programs compiled before in the same process keep the
+    setting they were compiled with (jit's in-memory cache ignores the flag).
+    """
+    import jax  # noqa: PLC0415
+
+    monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
+    before = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", before)
+
+
 @pytest.fixture(scope="session")
 def womd_example_path() -> pathlib.Path:
     """The real tf.Example TFRecord (scenario a3bb37c25ce56418)."""

@@ -26,8 +26,8 @@ _SETS = [
     "train.synthetic_pool=4",
     "train.shuffle=false",
     "train.batch_size=4",
-    "train.eval_size=4",
-    "train.eval_batch_size=4",
+    # No held-out validation: its program would be one more compile per process.
+    "train.eval_size=0",
     "train.eval_every=0",
     "train.ckpt_every=0",
     "train.num_steps=3",

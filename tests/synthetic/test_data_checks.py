@@ -24,6 +24,7 @@ def _check(num, start=0):
     return r
 
 
+@pytest.mark.usefixtures("xla_optimized")
 def test_data_checks_60_scenes():
     _check(60)
 
@@ -31,6 +32,7 @@ def test_data_checks_60_scenes():
 # The generator is frozen and the 60 scenes above run the same checks in CI;
 # this audit of 200 more (about 3 minutes) runs with `pytest -m exhaustive`.
 @pytest.mark.exhaustive
+@pytest.mark.usefixtures("xla_optimized")
 def test_data_checks_200_more_scenes():
     r = _check(200, start=60)
     assert np.isfinite(r["gen_cpu_s_per_scene"])
