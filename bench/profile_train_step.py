@@ -79,16 +79,6 @@ def _batch(cfg, n: int):
     return next(run_data.train_batches(0))
 
 
-def _median_s(fn, args, repeats: int) -> float:
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
-
-
 def _op_names(hlo_text: str) -> dict[str, str]:
     """Instruction name -> the model code path in its `op_name` metadata."""
     out = {}
@@ -156,24 +146,32 @@ def main(argv=None) -> int:
     def forward(p, b):
         return policy.apply_net(p["policy"], b.features, cfg)[0].trajectories
 
-    def measure(tag: str) -> dict:
+    def build() -> dict:
         t0 = time.perf_counter()
         grad = jax.jit(jax.grad(loss)).lower(params, batch, key).compile()
         compile_s = time.perf_counter() - t0
         fwd = jax.jit(forward).lower(params, batch).compile()
-        res = {
-            f"{tag}forward_s": round(_median_s(fwd, (params, batch), args.repeats), 4),
-            f"{tag}grad_s": round(
-                _median_s(grad, (params, batch, key), args.repeats), 4
-            ),
-            f"{tag}grad_compile_s": round(compile_s, 1),
-        }
-        if args.top and not tag:
-            res["top_ops_of_grad"] = _top_ops(
-                grad, (params, batch, key), grad.as_text(), args.top
-            )
-        return res
+        return {"grad": grad, "forward": fwd, "grad_compile_s": round(compile_s, 1)}
 
+    variants = {"": build()}
+    if args.compare_plain:
+        composed = layers.PointsEncoder
+        layers.PointsEncoder = PlainPointsEncoder
+        try:
+            variants["plain_"] = build()
+        finally:
+            layers.PointsEncoder = composed
+    # Interleaved repeats, so that a change in the machine's load hits every
+    # variant alike.
+    times = {(tag, fn): [] for tag in variants for fn in ("forward", "grad")}
+    for rep in range(args.repeats + 1):
+        for tag, fns in variants.items():
+            for fn in ("forward", "grad"):
+                a = (params, batch) if fn == "forward" else (params, batch, key)
+                t0 = time.perf_counter()
+                jax.block_until_ready(fns[fn](*a))
+                if rep:  # the first call of each is a warm-up
+                    times[(tag, fn)].append(time.perf_counter() - t0)
     out = {
         "config": args.config,
         "batch": args.batch,
@@ -182,18 +180,22 @@ def main(argv=None) -> int:
         "jax": jax.__version__,
         "devices": str(jax.devices()),
     }
-    out.update(measure(""))
+    for tag, fns in variants.items():
+        for fn in ("forward", "grad"):
+            out[f"{tag}{fn}_s"] = round(float(np.median(times[(tag, fn)])), 4)
+        out[f"{tag}grad_compile_s"] = fns["grad_compile_s"]
     if args.compare_plain:
-        composed = layers.PointsEncoder
-        layers.PointsEncoder = PlainPointsEncoder
-        try:
-            out.update(measure("plain_"))
-        finally:
-            layers.PointsEncoder = composed
-        out["plain_over_composed_forward"] = round(
-            out["plain_forward_s"] / out["forward_s"], 3
+        for fn in ("forward", "grad"):
+            out[f"plain_over_composed_{fn}"] = round(
+                out[f"plain_{fn}_s"] / out[f"{fn}_s"], 3
+            )
+    if args.top:
+        out["top_ops_of_grad"] = _top_ops(
+            variants[""]["grad"],
+            (params, batch, key),
+            variants[""]["grad"].as_text(),
+            args.top,
         )
-        out["plain_over_composed_grad"] = round(out["plain_grad_s"] / out["grad_s"], 3)
     print(json.dumps(out, indent=1))
     return 0
 
