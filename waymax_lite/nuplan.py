@@ -270,8 +270,8 @@ def corner_road_distance(
 def _sq_dist(a: jax.Array, b: jax.Array) -> jax.Array:
     """Squared distance of broadcast `(..., 2)` points, `(...)`.
 
-    dx^2 + dy^2 written out: the same values as a sum over the last axis, which
-    XLA:CPU runs as a slow size-2 reduction on pairwise (Q, R) grids.
+    dx^2 + dy^2 written out (the same values up to one ulp) instead of a sum over
+    the last axis, which XLA:CPU runs as a slow size-2 reduction on (Q, R) grids.
     """
     dx = a[..., 0] - b[..., 0]
     dy = a[..., 1] - b[..., 1]
