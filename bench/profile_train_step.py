@@ -1,7 +1,7 @@
 """Where the train step's time goes: forward / gradient medians and the top XLA ops.
 
-Times the policy forward and the gradient of the training loss (with the state
-perturbation) on one fixed batch of synthetic samples, then traces two gradient
+Times the policy forward and the gradient of the training task's loss (with the
+state perturbation) on one fixed batch of synthetic samples, then traces two gradient
 calls with `jax.profiler` and attributes the executed XLA ops to the model code
 that emitted them (the `op_name` metadata of the compiled HLO). Prints one JSON
 object:
@@ -40,8 +40,9 @@ if str(ROOT) not in sys.path:
 
 import flax.linen as nn  # noqa: E402
 
-from carplan_jax import augment, data, losses, policy  # noqa: E402
 from carplan_jax import config as _config  # noqa: E402
+from carplan_jax import policy  # noqa: E402
+from carplan_jax import task as task_lib  # noqa: E402
 from carplan_jax.model import layers  # noqa: E402
 
 
@@ -65,8 +66,8 @@ class PlainPointsEncoder(layers.PointsEncoder):
         return layers.masked_max(h, mask)
 
 
-def _batch(cfg, n: int):
-    """`n` synthetic training samples (the data pipeline's own builder)."""
+def _task(cfg, n: int):
+    """The training task (loss and data pipeline) with a store of `n` samples."""
     tc = dataclasses.replace(
         cfg.train,
         batch_size=n,
@@ -75,8 +76,7 @@ def _batch(cfg, n: int):
         train_samples=n,
         num_workers=1,
     )
-    run_data = data.make_run_data(tc, cfg.features)
-    return next(run_data.train_batches(0))
+    return task_lib.make_task(dataclasses.replace(cfg, train=tc))
 
 
 def _op_names(hlo_text: str) -> dict[str, str]:
@@ -135,13 +135,13 @@ def main(argv=None) -> int:
     ap.add_argument("--compare-plain", action="store_true")
     args = ap.parse_args(argv)
     cfg = _config.load_config(args.config, args.overrides)
-    batch = jax.tree.map(jnp.asarray, _batch(cfg, args.batch))
-    params = policy.init_train(jax.random.key(0), cfg)
+    task = _task(cfg, args.batch)
+    batch = jax.tree.map(jnp.asarray, next(task.train_batches(0)))
+    params = task.init_params(jax.random.key(0))
     key = jax.random.key(1)
 
-    def loss(p, b, k):
-        k1, k2 = jax.random.split(k)
-        return losses.compute_loss(p, augment.perturb_batch(b, k1, cfg), k2, cfg)[0]
+    def loss(p, b, k):  # the train step's loss, perturbation included
+        return task.loss_fn(p, b, k)[0]
 
     def forward(p, b):
         return policy.apply_net(p["policy"], b.features, cfg)[0].trajectories

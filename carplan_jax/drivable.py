@@ -42,12 +42,9 @@ def signed_distance(
     Returns:
       `(..., Q)` distances; -inf where there is no valid edge sample.
     """
-    # x^2 + y^2 written out (the same values up to one ulp) instead of a sum over
-    # the last axis: XLA:CPU ran that size-2 reduction as one of the train step's
-    # slowest ops.
-    dx = points[..., :, None, 0] - edge_xy[..., None, :, 0]  # (..., Q, E)
-    dy = points[..., :, None, 1] - edge_xy[..., None, :, 1]
-    d2 = jnp.where(edge_valid[..., None, :], dx * dx + dy * dy, jnp.inf)
+    # Not a sum over the last axis: a slow size-2 reduction on XLA:CPU.
+    d2 = geometry.squared_distance2(points[..., :, None, :], edge_xy[..., None, :, :])
+    d2 = jnp.where(edge_valid[..., None, :], d2, jnp.inf)  # (..., Q, E)
     i = jnp.argmin(d2, -1)  # (..., Q)
     take = lambda a: jnp.take_along_axis(a, i[..., None], -2)  # (..., Q, 2)
     r = points - take(edge_xy)

@@ -51,6 +51,18 @@ def cross2(a: jax.Array, b: jax.Array) -> jax.Array:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
+def squared_distance2(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Squared 2-D distance of broadcast `(..., 2)` points: `(...)`.
+
+    dx^2 + dy^2 written out (the same values up to one ulp) instead of a sum over
+    the last axis, which XLA:CPU runs as a slow size-2 reduction on pairwise
+    grids (nearest road-edge / lane samples).
+    """
+    dx = a[..., 0] - b[..., 0]
+    dy = a[..., 1] - b[..., 1]
+    return dx * dx + dy * dy
+
+
 def box_corners(box: jax.Array) -> jax.Array:
     """Corners of 5-DoF boxes `(..., 5)` -> `(..., 4, 2)`.
 

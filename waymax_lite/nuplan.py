@@ -267,17 +267,6 @@ def corner_road_distance(
     return jnp.max(road_edge_distance(corners, jnp.full((4,), z), roadgraph))
 
 
-def _sq_dist(a: jax.Array, b: jax.Array) -> jax.Array:
-    """Squared distance of broadcast `(..., 2)` points, `(...)`.
-
-    dx^2 + dy^2 written out (the same values up to one ulp) instead of a sum over
-    the last axis, which XLA:CPU runs as a slow size-2 reduction on (Q, R) grids.
-    """
-    dx = a[..., 0] - b[..., 0]
-    dy = a[..., 1] - b[..., 1]
-    return dx * dx + dy * dy
-
-
 def _lane_points(roadgraph: datatypes.RoadgraphPoints) -> jax.Array:
     mask = jnp.zeros(roadgraph.types.shape, bool)
     for t in VEHICLE_LANE_TYPES:
@@ -307,7 +296,7 @@ def lane_match(
       is inf (and direction 0, type -1, id -1) without lane samples.
     """
     cand = _lane_points(roadgraph)
-    d2 = _sq_dist(xy[:, None, :], roadgraph.xy[None])
+    d2 = geometry.squared_distance2(xy[:, None, :], roadgraph.xy[None])
     d2 = jnp.where(cand[None], d2, jnp.inf)
     if heading is None:
         i = jnp.argmin(d2, -1)
@@ -361,7 +350,7 @@ def path_position(
     t = jnp.sum(rel * seg[None], -1) / jnp.maximum(seg_len**2, 1e-12)[None]
     t = jnp.clip(t, 0.0, 1.0)
     foot = a[None] + t[..., None] * seg[None]
-    d2 = _sq_dist(xy[:, None, :], foot)
+    d2 = geometry.squared_distance2(xy[:, None, :], foot)
     d2 = jnp.where(seg_ok[None], d2, jnp.inf)
     j = jnp.argmin(d2, -1)
     s = cum[j] + jnp.take_along_axis(t, j[:, None], -1)[:, 0] * seg_len[j]
