@@ -567,8 +567,7 @@ class SampleStore:
         d = _shard_dir(self.root, k)
         names = sorted(f for f in os.listdir(d) if f.endswith(".npy"))
         self._maps[k] = {
-            n[: -len(".npy")]: np.load(os.path.join(d, n), mmap_mode="r")
-            for n in names
+            n[: -len(".npy")]: np.load(os.path.join(d, n), mmap_mode="r") for n in names
         }
         while len(self._maps) > self.OPEN_SHARDS:
             self._maps.popitem(last=False)

@@ -6,6 +6,7 @@ closed-loop validation, the data streams and the export.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -136,21 +137,16 @@ def _expert_load(out: Any, ones: jax.Array) -> dict[str, Any]:
     return out
 
 
-def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
-    """The CarPLAN task: `policy.init_train` params, `losses.compute_loss`, data.
+@functools.lru_cache(maxsize=8)
+def _carplan_functions(config: Any) -> tuple[Callable, LossFn, Callable, Callable]:
+    """`(init_params, loss_fn, eval_fn, export_params)`: pure functions of `config`.
 
-    Args:
-      config: the experiment config.
-      cache_dir: overrides `train.cache_dir` (None: use the config's).
+    Cached per (hashable) config so that every run of the same config in a
+    process hands `train` the same function objects, and `train` reuses the
+    programs it compiled for them (a resumed or repeated run in one process does
+    not trace and compile the model again).
     """
     from carplan_jax import augment, losses, policy  # noqa: PLC0415
-
-    tcfg = config.train
-    run_data = data.make_run_data(
-        tcfg,
-        config.features,
-        cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
-    )
 
     def loss_fn(params, batch, key):
         if config.augment.perturb_prob > 0:
@@ -158,6 +154,34 @@ def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
             batch = augment.perturb_batch(batch, k_aug, config)
         loss, metrics = losses.compute_loss(params, batch, key, config)
         return loss, {k: v for k, v in metrics.items() if k != "loss"}
+
+    def init_params(key):
+        return policy.init_train(key, config)
+
+    def eval_fn(params, batch):
+        return open_loop_metrics(params, batch, config)
+
+    def export_params(params):
+        # The prediction head rides along for the post-processing forecasts.
+        return {"policy": params["policy"], "predictor": params["predictor"]}
+
+    return init_params, loss_fn, eval_fn, export_params
+
+
+def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
+    """The CarPLAN task: `policy.init_train` params, `losses.compute_loss`, data.
+
+    Args:
+      config: the experiment config.
+      cache_dir: overrides `train.cache_dir` (None: use the config's).
+    """
+    tcfg = config.train
+    run_data = data.make_run_data(
+        tcfg,
+        config.features,
+        cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
+    )
+    init_params, loss_fn, eval_fn, export_params = _carplan_functions(config)
 
     closed_loop_fn = None
     if tcfg.closed_loop_every > 0 and tcfg.closed_loop_scenes > 0:
@@ -180,14 +204,10 @@ def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
 
     return Task(
         closed_loop_fn=closed_loop_fn,
-        init_params=lambda key: policy.init_train(key, config),
+        init_params=init_params,
         loss_fn=loss_fn,
-        eval_fn=lambda params, batch: open_loop_metrics(params, batch, config),
+        eval_fn=eval_fn,
         train_batches=run_data.train_batches,
         eval_batches=run_data.eval_batches,
-        # The prediction head rides along for the post-processing forecasts.
-        export_params=lambda params: {
-            "policy": params["policy"],
-            "predictor": params["predictor"],
-        },
+        export_params=export_params,
     )

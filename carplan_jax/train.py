@@ -18,6 +18,7 @@ schema (`TrainConfig`, `OptimConfig`) in `config`.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -25,7 +26,7 @@ import os
 import pathlib
 import time
 from collections.abc import Callable, Iterable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -223,6 +224,71 @@ def evaluate(
 
 
 # ----------------------------------------------------------------------------
+# The compiled programs of a run, reused by later runs of the same task.
+
+
+class _Programs(NamedTuple):
+    tx: Any  # optax.GradientTransformation
+    step_fn: Callable  # jitted `train_step(state, batch)`, state donated
+    eval_step: Callable | None  # jitted `eval_fn(params, batch)`, or None
+    init_state: Callable[[], train_state.TrainState]  # jitted, replicated
+
+
+_PROGRAMS: collections.OrderedDict = collections.OrderedDict()
+_PROGRAMS_KEPT = 2
+
+
+def _programs(
+    task: Task, ocfg: optim.OptimConfig, num_steps: int, seed: int, mesh
+) -> _Programs:
+    """The optimizer and the jitted step / validation / init of a run.
+
+    The same task functions (`make_task` hands out one set per config), optimizer
+    settings, length, seed and devices give the same jitted functions, so a run
+    resumed or repeated in the same process (a resume after `stop_after`, an
+    ablation's second call, the tests) reuses the traced and compiled programs.
+    The last two sets are kept.
+    """
+    has_eval = task.eval_fn is not None and task.eval_batches is not None
+    key = (
+        task.loss_fn,
+        task.eval_fn if has_eval else None,
+        task.init_params,
+        ocfg,
+        num_steps,
+        seed,
+        mesh.axis_names,
+        tuple(d.id for d in mesh.devices.flat),
+    )
+    if key in _PROGRAMS:
+        _PROGRAMS.move_to_end(key)
+        return _PROGRAMS[key]
+    tx, schedule = optim.make_optimizer(ocfg, num_steps)
+    rep = parallel.replicated(mesh)
+    eval_step = None
+    if has_eval:
+        # Replicated outputs: every host sees the whole batch's values (a
+        # batch-sharded output could not be fetched across hosts).
+        eval_step = jax.jit(
+            task.eval_fn,
+            in_shardings=(rep, parallel.batch_sharding(mesh)),
+            out_shardings=rep,
+        )
+    programs = _Programs(
+        tx=tx,
+        step_fn=jit_train_step(make_train_step(task.loss_fn, tx, schedule), mesh),
+        eval_step=eval_step,
+        init_state=jax.jit(
+            lambda: train_state.init(task.init_params, tx, seed), out_shardings=rep
+        ),
+    )
+    _PROGRAMS[key] = programs
+    while len(_PROGRAMS) > _PROGRAMS_KEPT:
+        _PROGRAMS.popitem(last=False)
+    return programs
+
+
+# ----------------------------------------------------------------------------
 # The loop.
 
 
@@ -269,18 +335,7 @@ def train(
     if task is None:
         task = make_task(config)
 
-    tx, schedule = optim.make_optimizer(ocfg, tcfg.num_steps)
-    step_fn = jit_train_step(make_train_step(task.loss_fn, tx, schedule), mesh)
-    rep = parallel.replicated(mesh)
-    eval_step = None
-    if task.eval_fn is not None and task.eval_batches is not None:
-        # Replicated outputs: every host sees the whole batch's values (a
-        # batch-sharded output could not be fetched across hosts).
-        eval_step = jax.jit(
-            task.eval_fn,
-            in_shardings=(rep, parallel.batch_sharding(mesh)),
-            out_shardings=rep,
-        )
+    programs = _programs(task, ocfg, tcfg.num_steps, tcfg.seed, mesh)
 
     best_metric, best_mode = tcfg.best_metric, "min"
     if task.closed_loop_fn is not None and tcfg.closed_loop_every > 0:
@@ -299,9 +354,7 @@ def train(
             tcfg,
             workdir,
             task,
-            tx,
-            step_fn,
-            eval_step,
+            programs,
             mesh,
             manager,
             progress,
@@ -318,16 +371,15 @@ def _run(
     tcfg,
     workdir,
     task,
-    tx,
-    step_fn,
-    eval_step,
+    programs,
     mesh,
     manager,
     progress,
     stop_after,
 ) -> dict[str, Any]:
+    step_fn, eval_step = programs.step_fn, programs.eval_step
     rep = parallel.replicated(mesh)
-    abstract = train_state.abstract(task.init_params, tx, tcfg.seed)
+    abstract = train_state.abstract(task.init_params, programs.tx, tcfg.seed)
     abstract = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep), abstract
     )
@@ -339,10 +391,7 @@ def _run(
         state, _, data_state = checkpointing.restore(manager, latest, abstract)
         start_step = int(data_state.get("step", int(state.step)))
     else:
-        state = jax.jit(
-            lambda: train_state.init(task.init_params, tx, tcfg.seed),
-            out_shardings=rep,
-        )()
+        state = programs.init_state()
         start_step = 0
     is_main = jax.process_index() == 0
     if is_main:

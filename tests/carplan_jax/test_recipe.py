@@ -231,9 +231,7 @@ def test_model_reads_the_on_route_flags(tiny):
     m = f.map_valid.at[0, :].set(True)
     f2 = f.replace(map_valid=m, map_type=f.map_type.at[0].set(types.MAP_LANE))
     a = plan(params, f2, tiny)
-    b = plan(
-        params, f2.replace(map_on_route=f2.map_on_route.at[0].set(True)), tiny
-    )
+    b = plan(params, f2.replace(map_on_route=f2.map_on_route.at[0].set(True)), tiny)
     assert not np.allclose(np.asarray(a.trajectories), np.asarray(b.trajectories))
     # without the embedding (old checkpoints) the flags are ignored
     old = dataclasses.replace(

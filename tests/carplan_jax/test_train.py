@@ -357,6 +357,41 @@ def test_resume_continues_exactly(tmp_path):
     assert again["step"] == 12 and again["resumed_from"] == 12
 
 
+def test_runs_of_the_same_task_reuse_the_compiled_programs(tmp_path):
+    config = ToyConfig()
+    base = toy_task(config)
+    traces = []
+
+    def loss_fn(params, batch, key):
+        traces.append(1)  # once per trace of the train step
+        return base.loss_fn(params, batch, key)
+
+    task = dataclasses.replace(base, loss_fn=loss_fn)
+    train.train(config, tmp_path / "a", task=task, progress=False, stop_after=6)
+    train.train(config, tmp_path / "a", task=task, progress=False)  # resumed
+    train.train(config, tmp_path / "b", task=task, progress=False)  # another run
+    assert len(traces) == 1
+    # Other optimizer settings or another length: a new program.
+    faster = dataclasses.replace(
+        config, optim=dataclasses.replace(config.optim, learning_rate=0.01)
+    )
+    train.train(faster, tmp_path / "c", task=task, progress=False)
+    assert len(traces) == 2
+    # Reuse changes nothing: the repeated run equals the first one.
+    assert _train_losses(tmp_path / "a") == _train_losses(tmp_path / "b")
+
+
+def test_make_task_hands_out_one_set_of_functions_per_config(tmp_path):
+    sets = ["train.train_samples=0", "train.synthetic_pool=2", "train.eval_size=0"]
+    sets.append(f"train.cache_dir={tmp_path}")
+    a = task_lib.make_task(_config.load_config("tiny", sets))
+    b = task_lib.make_task(_config.load_config("tiny", sets))
+    c = task_lib.make_task(_config.load_config("tiny", [*sets, "model.dim=8"]))
+    for name in ("init_params", "loss_fn", "eval_fn", "export_params"):
+        assert getattr(a, name) is getattr(b, name), name
+        assert getattr(a, name) is not getattr(c, name), name
+
+
 def test_config_mismatch_with_checkpoint_is_an_error(tmp_path):
     config = ToyConfig()
     short = dataclasses.replace(
