@@ -10,6 +10,9 @@
                           loop: dev AR[95:75]), see `export_selected_policy`
   workdir/nan_dump_*.npz  written when a loss goes NaN (then the run stops)
 
+Runs of the same task in one process (a resume after `stop_after`, a repeated
+run) reuse its traced and compiled programs (`_programs`).
+
 The parts live in their own modules: the pure, jitted step in `train_step`,
 devices and sharding in `parallel`, what is trained (model, loss, data,
 validation) in `task`, the `carplan train` command in `train_cli`, the config
