@@ -328,7 +328,8 @@ def adopt_run(
 
     The run must have been trained with exactly the cell's config: its saved
     `config.json` is compared key by key with `cfg` (the model, the data, the
-    schedule, the seed, everything). The source is not modified: its policy is
+    schedule, the seed, everything; a key the config gained since the run
+    counts with its default). The source is not modified: its policy is
     copied to `run_dir/policy_best`, its log to `run_dir/log.jsonl`, and
     `train_summary.json` records where it came from.
 
@@ -348,6 +349,7 @@ def adopt_run(
     """
     import shutil  # noqa: PLC0415
 
+    from carplan_jax import config as _config  # noqa: PLC0415
     from carplan_jax import train  # noqa: PLC0415
 
     source = pathlib.Path(source).absolute()
@@ -361,6 +363,12 @@ def adopt_run(
         if not ok:
             raise ValueError(f"cannot adopt {source}: no {need}")
     saved = json.loads((source / "config.json").read_text())
+    # Keys added to the config since the run was trained take their defaults
+    # (what that code did), as when the run is loaded.
+    try:
+        saved = train.config_to_dict(_config.from_dict(saved, type(cfg)))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"cannot adopt {source}: its config.json: {err}") from err
     diffs = train.config_differences(saved, train.config_to_dict(cfg))
     if diffs:
         lines = "\n".join(f"  {k}: run {a!r} != cell {b!r}" for k, a, b in diffs)

@@ -401,6 +401,9 @@ class TrainConfig:
       closed_loop_scenes: `synthetic-dev` scenes of each closed-loop validation.
       closed_loop_batch_size: scenes per jitted rollout call.
       closed_loop_agents: 'idm' (reactive) or 'log' (non-reactive) others.
+      fast_compile: compile the run's programs (train step, init, validation,
+        closed-loop rollout) for compile speed, not run speed
+        (`carplan_jax.xla_options`): for short runs such as `tiny`'s.
     """
 
     batch_size: int = 32
@@ -434,6 +437,7 @@ class TrainConfig:
     closed_loop_scenes: int = 0
     closed_loop_batch_size: int = 16
     closed_loop_agents: str = "idm"
+    fast_compile: bool = False
 
     def __post_init__(self):
         for name in ("batch_size", "num_steps", "log_every", "keep_last"):

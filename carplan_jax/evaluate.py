@@ -36,6 +36,7 @@ from carplan_jax import (
     postprocess,
     reference_lines,
     types,
+    xla_options,
 )
 from carplan_jax import config as _config
 from waymax_lite import controller, datatypes, metrics, rollout, runner, simulator
@@ -523,7 +524,10 @@ class ClosedLoopValidator:
         self.batch_size = max(1, min(batch_size, self.n))
         cfg = rollout.RolloutConfig(agents=agents)
         self._fn = rollout.make_batched_rollout(
-            carplan_actor(config), cfg, params_in_axes=(None, 0)
+            carplan_actor(config),
+            cfg,
+            params_in_axes=(None, 0),
+            compiler_options=xla_options.compiler_options(config.train.fast_compile),
         )
 
     def __call__(self, policy_params: Any) -> dict[str, float]:

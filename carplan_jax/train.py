@@ -11,7 +11,8 @@
   workdir/nan_dump_*.npz  written when a loss goes NaN (then the run stops)
 
 Runs of the same task in one process (a resume after `stop_after`, a repeated
-run) reuse its traced and compiled programs (`_programs`).
+run) reuse its traced and compiled programs (`_programs`); `train.fast_compile`
+compiles them for compile speed (`xla_options`).
 
 The parts live in their own modules: the pure, jitted step in `train_step`,
 devices and sharding in `parallel`, what is trained (model, loss, data,
@@ -34,7 +35,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from carplan_jax import checkpointing, data, optim, parallel, train_state
+from carplan_jax import checkpointing, data, optim, parallel, train_state, xla_options
 from carplan_jax.config import TrainConfig
 from carplan_jax.task import Task, make_task
 from carplan_jax.train_step import jit_train_step, make_train_step
@@ -242,7 +243,12 @@ _PROGRAMS_KEPT = 2
 
 
 def _programs(
-    task: Task, ocfg: optim.OptimConfig, num_steps: int, seed: int, mesh
+    task: Task,
+    ocfg: optim.OptimConfig,
+    num_steps: int,
+    seed: int,
+    mesh,
+    compiler_options: dict[str, Any] | None = None,
 ) -> _Programs:
     """The optimizer and the jitted step / validation / init of a run.
 
@@ -250,7 +256,8 @@ def _programs(
     settings, length, seed and devices give the same jitted functions, so a run
     resumed or repeated in the same process (a resume after `stop_after`, an
     ablation's second call, the tests) reuses the traced and compiled programs.
-    The last two sets are kept.
+    The last two sets are kept. `compiler_options` go to every `jax.jit`
+    (`xla_options.compiler_options`).
     """
     has_eval = task.eval_fn is not None and task.eval_batches is not None
     key = (
@@ -262,6 +269,7 @@ def _programs(
         seed,
         mesh.axis_names,
         tuple(d.id for d in mesh.devices.flat),
+        tuple(sorted((compiler_options or {}).items())),
     )
     if key in _PROGRAMS:
         _PROGRAMS.move_to_end(key)
@@ -276,13 +284,18 @@ def _programs(
             task.eval_fn,
             in_shardings=(rep, parallel.batch_sharding(mesh)),
             out_shardings=rep,
+            compiler_options=compiler_options,
         )
     programs = _Programs(
         tx=tx,
-        step_fn=jit_train_step(make_train_step(task.loss_fn, tx, schedule), mesh),
+        step_fn=jit_train_step(
+            make_train_step(task.loss_fn, tx, schedule), mesh, compiler_options
+        ),
         eval_step=eval_step,
         init_state=jax.jit(
-            lambda: train_state.init(task.init_params, tx, seed), out_shardings=rep
+            lambda: train_state.init(task.init_params, tx, seed),
+            out_shardings=rep,
+            compiler_options=compiler_options,
         ),
     )
     _PROGRAMS[key] = programs
@@ -338,7 +351,14 @@ def train(
     if task is None:
         task = make_task(config)
 
-    programs = _programs(task, ocfg, tcfg.num_steps, tcfg.seed, mesh)
+    programs = _programs(
+        task,
+        ocfg,
+        tcfg.num_steps,
+        tcfg.seed,
+        mesh,
+        xla_options.compiler_options(getattr(tcfg, "fast_compile", False)),
+    )
 
     best_metric, best_mode = tcfg.best_metric, "min"
     if task.closed_loop_fn is not None and tcfg.closed_loop_every > 0:

@@ -68,7 +68,11 @@ def make_train_step(
     return train_step
 
 
-def jit_train_step(step_fn: Callable, mesh: jax.sharding.Mesh) -> Callable:
+def jit_train_step(
+    step_fn: Callable,
+    mesh: jax.sharding.Mesh,
+    compiler_options: dict[str, Any] | None = None,
+) -> Callable:
     """`jax.jit` of the step: donated state, replicated state, sharded batch."""
     rep, bat = parallel.replicated(mesh), parallel.batch_sharding(mesh)
     return jax.jit(
@@ -76,4 +80,5 @@ def jit_train_step(step_fn: Callable, mesh: jax.sharding.Mesh) -> Callable:
         in_shardings=(rep, bat),
         out_shardings=(rep, rep),
         donate_argnums=0,
+        compiler_options=compiler_options,
     )

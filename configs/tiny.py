@@ -39,8 +39,9 @@ def get_config() -> _config.ExperimentConfig:
         ),
         augment=_config.AugmentConfig(perturb_prob=0.5),
         optim=_config.OptimConfig(learning_rate=3e-3, warmup_steps=0),
-        # A small sample store (~10 generated episodes) and 4 closed-loop dev
-        # scenes: a fresh clone starts training within seconds.
+        # A small sample store (~10 generated episodes), 4 closed-loop dev
+        # scenes, and programs compiled for compile speed (the run is mostly
+        # compilation): a fresh clone starts training within a minute.
         train=_config.TrainConfig(
             batch_size=4,
             num_steps=10,
@@ -49,5 +50,6 @@ def get_config() -> _config.ExperimentConfig:
             train_samples=64,
             closed_loop_every=10,
             closed_loop_scenes=4,
+            fast_compile=True,
         ),
     )

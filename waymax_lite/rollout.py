@@ -487,6 +487,7 @@ def make_batched_rollout(
     sdc_actor: _agents.Actor,
     config: RolloutConfig = RolloutConfig(),
     params_in_axes: Any = None,
+    compiler_options: dict[str, Any] | None = None,
 ) -> Callable[[Any, datatypes.SimulatorState, jax.Array], RolloutOutput]:
     """Returns `jit(vmap(rollout))`: `fn(params, states (B, ...), rngs (B,))`.
 
@@ -495,9 +496,13 @@ def make_batched_rollout(
       config: rollout settings.
       params_in_axes: vmap axes of `params` (a pytree prefix): None = shared by
         the batch; e.g. `(None, 0)` for `(model_params, per_scenario_params)`.
+      compiler_options: XLA options of the compiled program (`jax.jit`'s).
     """
 
     def one(params, scenario, rng):
         return rollout(scenario, sdc_actor, config, params, rng)
 
-    return jax.jit(jax.vmap(one, in_axes=(params_in_axes, 0, 0)))
+    return jax.jit(
+        jax.vmap(one, in_axes=(params_in_axes, 0, 0)),
+        compiler_options=compiler_options,
+    )

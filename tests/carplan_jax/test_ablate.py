@@ -263,6 +263,17 @@ def test_an_adopted_run_is_used_as_the_cell_and_must_match_its_config(
     half = _exported_run(tmp_path / "half", cell("CarPLAN"), done=False)
     with pytest.raises(ValueError, match="unfinished"):
         ablate.adopt_run(half, tmp_path / "cell", cell("CarPLAN"))
+    # A run saved before the config gained a key is adopted by a cell with that
+    # key's default (what the older code did), and refused by one without.
+    old_cfg = config.override(cell("CarPLAN"), ["train.fast_compile=false"])
+    old = _exported_run(tmp_path / "old", old_cfg)
+    saved = json.loads((old / "config.json").read_text())
+    del saved["train"]["fast_compile"]
+    (old / "config.json").write_text(json.dumps(saved))
+    ablate.adopt_run(old, tmp_path / "old_cell", old_cfg)
+    assert (tmp_path / "old_cell" / "policy_best").is_dir()
+    with pytest.raises(ValueError, match="train.fast_compile: run False != cell True"):
+        ablate.adopt_run(old, tmp_path / "new_cell", cell("CarPLAN"))
     assert ablate.parse_adopt(["+DPE:2=runs/x"]) == {("+DPE", 2): "runs/x"}
     for bad in ("CarPLAN=runs/x", "CarPLAN:a=runs/x", "CarPLAN:0="):
         with pytest.raises(ValueError, match="VARIANT:SEED=DIR"):

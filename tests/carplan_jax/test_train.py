@@ -29,6 +29,7 @@ from carplan_jax import (
     train_cli,
     train_state,
     train_step,
+    xla_options,
 )
 from carplan_jax import config as _config
 from carplan_jax import task as task_lib
@@ -379,6 +380,35 @@ def test_runs_of_the_same_task_reuse_the_compiled_programs(tmp_path):
     assert len(traces) == 2
     # Reuse changes nothing: the repeated run equals the first one.
     assert _train_losses(tmp_path / "a") == _train_losses(tmp_path / "b")
+
+
+def test_fast_compile_reaches_the_programs_of_a_run(tmp_path, monkeypatch):
+    # A bogus option makes any compile that receives it fail.
+    bogus = (("xla_no_such_option_for_this_test", True),)
+    config = ToyConfig()
+    task = toy_task(config)
+    mesh = parallel.make_mesh()
+    args = (task, config.optim, config.train.num_steps, config.train.seed, mesh)
+    good = train._programs(*args)
+    state = good.init_state()
+    batch = parallel.shard_batch(next(task.train_batches(0)), mesh)
+    bad = train._programs(*args, dict(bogus))
+    assert bad is not good  # other options: other programs
+    with pytest.raises(Exception, match="No such compile option"):
+        bad.init_state()
+    with pytest.raises(Exception, match="No such compile option"):
+        bad.step_fn(state, batch)
+    with pytest.raises(Exception, match="No such compile option"):
+        bad.eval_step(state.params, batch)
+    # `train` passes the config's choice: on, the options; off, none.
+    monkeypatch.setattr(xla_options, "fast_compile_options", lambda: bogus)
+    fast = dataclasses.replace(
+        config, train=dataclasses.replace(config.train, fast_compile=True)
+    )
+    with pytest.raises(Exception, match="No such compile option"):
+        train.train(fast, tmp_path / "fast", task=toy_task(fast), progress=False)
+    off = train.train(config, tmp_path / "off", task=toy_task(config), progress=False)
+    assert off["step"] == config.train.num_steps
 
 
 def test_make_task_hands_out_one_set_of_functions_per_config(tmp_path):
