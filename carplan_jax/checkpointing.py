@@ -12,7 +12,9 @@ checkpoint's params without building the model.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import math
 import pathlib
 import shutil
@@ -95,7 +97,24 @@ def open_manager(
     ):
         for args_cls in _ARGS[name]:
             registry.add(name, args_cls, handler)
-    return ocp.CheckpointManager(path, options=options, handler_registry=registry)
+    with _without_read_only_warning():
+        return ocp.CheckpointManager(path, options=options, handler_registry=registry)
+
+
+class _DropReadOnlyWarning(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Given directory is read only")
+
+
+@contextlib.contextmanager
+def _without_read_only_warning():
+    """Orbax warns on every read-only open (the mode asked for: not news)."""
+    logger, drop = logging.getLogger("absl"), _DropReadOnlyWarning()
+    logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        logger.removeFilter(drop)
 
 
 _ARGS = {

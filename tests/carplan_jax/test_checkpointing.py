@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -42,7 +44,7 @@ def _assert_tree_equal(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-def test_round_trip_restores_everything(tmp_path):
+def test_round_trip_restores_everything(tmp_path, caplog):
     state, tx = _state(step=7)
     cfg = {"name": "t", "model": {"dim": 4}, "tuple": [1, 2]}
     with checkpointing.open_manager(tmp_path) as mngr:
@@ -58,6 +60,10 @@ def test_round_trip_restores_everything(tmp_path):
     _assert_tree_equal(restored, state)
     assert int(restored.step) == 7
     assert cfg2 == cfg and data_state == {"step": 7, "seed": 1}
+    # Opening read-only (the resume and export paths) prints no orbax warning.
+    with caplog.at_level(logging.WARNING):
+        checkpointing.open_manager(tmp_path, read_only=True).close()
+    assert not [r for r in caplog.records if "read only" in r.getMessage()]
     # The restored base key gives the same per-step keys.
     np.testing.assert_array_equal(
         jax.random.key_data(restored.step_key()), jax.random.key_data(state.step_key())
