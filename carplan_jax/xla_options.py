@@ -38,19 +38,28 @@ def _known(options: dict[str, Any]) -> bool:
     return True
 
 
-@functools.cache
 def fast_compile_options() -> tuple[tuple[str, Any], ...]:
     """The fast-compile options this jaxlib knows, for JAX's default backend.
 
     Returned as sorted `(name, value)` pairs (hashable); an option a newer
-    jaxlib dropped is left out rather than failing every compile.
+    jaxlib dropped is left out rather than failing every compile. Empty when
+    the process compiles for speed already (`jax_disable_most_optimizations`,
+    as the tests do): per-program options on top of it only cost compile time
+    (the tiny train + resume test's first run: 123 -> 162 s).
     """
+    if jax.config.read("jax_disable_most_optimizations"):
+        return ()
+    return _known_fast_options(jax.default_backend())
+
+
+@functools.cache
+def _known_fast_options(backend: str) -> tuple[tuple[str, Any], ...]:
     wanted = dict(FAST_COMPILE)
-    if jax.default_backend() == "cpu":
+    if backend == "cpu":
         wanted.update(_CPU_FAST_COMPILE)
     return tuple(sorted((k, v) for k, v in wanted.items() if _known({k: v})))
 
 
 def compiler_options(fast: bool) -> dict[str, Any] | None:
     """`jax.jit(..., compiler_options=...)` for a run: None = XLA's defaults."""
-    return dict(fast_compile_options()) if fast else None
+    return (dict(fast_compile_options()) or None) if fast else None

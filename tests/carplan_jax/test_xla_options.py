@@ -17,12 +17,21 @@ BOGUS = "xla_no_such_option_for_this_test"
 
 @pytest.fixture
 def fresh_probe():
-    xla_options.fast_compile_options.cache_clear()
+    xla_options._known_fast_options.cache_clear()
     yield
-    xla_options.fast_compile_options.cache_clear()
+    xla_options._known_fast_options.cache_clear()
 
 
-def test_fast_compile_options_are_the_known_ones(fresh_probe, monkeypatch):
+def test_no_options_on_top_of_a_process_that_compiles_for_speed():
+    # The suite runs with jax_disable_most_optimizations (conftest).
+    assert jax.config.read("jax_disable_most_optimizations")
+    assert xla_options.fast_compile_options() == ()
+    assert xla_options.compiler_options(True) is None
+
+
+def test_fast_compile_options_are_the_known_ones(
+    xla_optimized, fresh_probe, monkeypatch
+):
     got = dict(xla_options.fast_compile_options())
     assert got["xla_backend_optimization_level"] == 0
     assert got["xla_llvm_disable_expensive_passes"] is True
@@ -32,20 +41,22 @@ def test_fast_compile_options_are_the_known_ones(fresh_probe, monkeypatch):
     assert xla_options.compiler_options(False) is None
     # An option this jaxlib does not know is left out, not passed to XLA.
     monkeypatch.setitem(xla_options.FAST_COMPILE, BOGUS, True)
-    xla_options.fast_compile_options.cache_clear()
+    xla_options._known_fast_options.cache_clear()
     assert dict(xla_options.fast_compile_options()) == got
 
 
-def test_a_fast_compiled_program_computes_the_same_values():
+def test_a_fast_compiled_program_computes_the_same_values(xla_optimized):
     def f(x):
         return jnp.tanh(x @ x.T) * jnp.exp(-x.sum(-1, keepdims=True))
 
     x = jax.random.normal(jax.random.key(0), (16, 8))
-    fast = jax.jit(f, compiler_options=xla_options.compiler_options(True))(x)
+    options = xla_options.compiler_options(True)
+    assert options  # fast against XLA's full optimisation
+    fast = jax.jit(f, compiler_options=options)(x)
     np.testing.assert_allclose(fast, jax.jit(f)(x), rtol=1e-5, atol=1e-6)
 
 
-def test_fast_compile_reaches_the_closed_loop_rollout(monkeypatch):
+def test_fast_compile_reaches_the_closed_loop_rollout(xla_optimized, monkeypatch):
     seen = []
 
     def spy(*args, **kwargs):
@@ -54,7 +65,9 @@ def test_fast_compile_reaches_the_closed_loop_rollout(monkeypatch):
 
     monkeypatch.setattr(rollout, "make_batched_rollout", spy)
     dev = evaluate.DevSet(states=None, inputs=None, intention=np.zeros(2, np.int32))
-    for name, want in (("tiny", xla_options.compiler_options(True)), ("cpu", None)):
+    fast = xla_options.compiler_options(True)
+    assert fast
+    for name, want in (("tiny", fast), ("cpu", None)):
         cfg = _config.load_config(name)
         evaluate.ClosedLoopValidator(cfg, dev)
         assert seen[-1] == want, name
