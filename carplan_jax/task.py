@@ -168,18 +168,22 @@ def _carplan_functions(config: Any) -> tuple[Callable, LossFn, Callable, Callabl
     return init_params, loss_fn, eval_fn, export_params
 
 
-def make_task(config: Any, *, cache_dir: str | None = None) -> Task:
+def make_task(
+    config: Any, *, cache_dir: str | None = None, progress: bool = False
+) -> Task:
     """The CarPLAN task: `policy.init_train` params, `losses.compute_loss`, data.
 
     Args:
       config: the experiment config.
       cache_dir: overrides `train.cache_dir` (None: use the config's).
+      progress: progress bars while the data is built (a sample store written).
     """
     tcfg = config.train
     run_data = data.make_run_data(
         tcfg,
         config.features,
         cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
+        progress=progress,
     )
     init_params, loss_fn, eval_fn, export_params = _carplan_functions(config)
 

@@ -349,7 +349,8 @@ def train(
             f"of devices ({mesh.size})"
         )
     if task is None:
-        task = make_task(config)
+        # A sample store written on first use takes minutes to hours: a bar.
+        task = make_task(config, progress=progress and jax.process_index() == 0)
 
     programs = _programs(
         task,

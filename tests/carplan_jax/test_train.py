@@ -411,6 +411,29 @@ def test_fast_compile_reaches_the_programs_of_a_run(tmp_path, monkeypatch):
     assert off["step"] == config.train.num_steps
 
 
+def test_a_sample_store_written_at_start_shows_a_progress_bar(
+    tmp_path, capsys, monkeypatch
+):
+    sets = ["train.train_samples=8", "train.eval_size=0", f"train.cache_dir={tmp_path}"]
+    cfg = _config.load_config("tiny", sets)
+    task_lib.make_task(cfg, progress=True)  # writes the store: one episode
+    assert "samples: 100%" in capsys.readouterr().err
+    task_lib.make_task(cfg, progress=True)  # written already: nothing to show
+    assert "samples" not in capsys.readouterr().err
+    # `train` asks for the bars when it shows its own.
+    asked = []
+
+    def spy(config, **kwargs):
+        asked.append(kwargs.get("progress"))
+        return toy_task(ToyConfig())
+
+    monkeypatch.setattr(train, "make_task", spy)
+    toy = ToyConfig()
+    for progress in (True, False):
+        train.train(toy, tmp_path / f"run{progress}", progress=progress)
+    assert asked == [True, False]
+
+
 def test_make_task_hands_out_one_set_of_functions_per_config(tmp_path):
     sets = ["train.train_samples=0", "train.synthetic_pool=2", "train.eval_size=0"]
     sets.append(f"train.cache_dir={tmp_path}")
@@ -594,7 +617,11 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
     ckpts = checkpointing.open_manager(killed / "checkpoints", read_only=True)
     last = checkpointing.latest_step(ckpts)
     ckpts.close()
-    assert last is not None and last >= 10  # nothing lost beyond the last checkpoint
+    # Checkpoints every 5 steps, saved asynchronously: killed at step 13+, the
+    # step-10 save may still be in flight on a busy machine (its temporary
+    # directory left behind). Either way the resume starts at the last
+    # finished one and nothing is lost beyond it.
+    assert last in (10, 5), last
     subprocess.run(
         [sys.executable, str(THIS), "train", str(killed), "0"],
         env=env,
