@@ -6,7 +6,7 @@ closed-loop rollout takes longer than the run's steps. `train.fast_compile`
 compiles the run's programs with LLVM's optimisation off (what JAX's
 `jax_disable_most_optimizations` does, per program instead of process-wide)
 and, on CPU, with XLA's older elemental emitters: on the 2-core CPU the tiny
-train step compiles about 2.7x faster and runs about 3x slower. Values change
+train step compiles 2.3-2.8x faster and runs about 3x slower. Values change
 only at float-rounding level (other instruction selection).
 """
 
