@@ -605,23 +605,21 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
     deadline = time.time() + 600
     while time.time() < deadline:
         steps = [e["step"] for e in _safe_log(log) if e.get("event") == "train"]
-        if steps and max(steps) >= 13:
+        # Past step 13 and the (asynchronous) step-10 save finished: on a busy
+        # machine it can still be in flight three steps later.
+        if steps and max(steps) >= 13 and (killed / "checkpoints" / "10").is_dir():
             break
         time.sleep(0.05)
     else:
         proc.kill()
-        pytest.fail("the training child never reached step 13")
+        pytest.fail("the training child never reached step 13 with step 10 saved")
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     ckpts = checkpointing.open_manager(killed / "checkpoints", read_only=True)
     last = checkpointing.latest_step(ckpts)
     ckpts.close()
-    # Checkpoints every 5 steps, saved asynchronously: killed at step 13+, the
-    # step-10 save may still be in flight on a busy machine (its temporary
-    # directory left behind). Either way the resume starts at the last
-    # finished one and nothing is lost beyond it.
-    assert last in (10, 5), last
+    assert last is not None and last >= 10  # nothing lost beyond the last checkpoint
     subprocess.run(
         [sys.executable, str(THIS), "train", str(killed), "0"],
         env=env,
