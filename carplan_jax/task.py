@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
@@ -17,7 +18,7 @@ import numpy as np
 from carplan_jax import data
 from carplan_jax.train_step import LossFn
 
-__all__ = ["Task", "make_task", "open_loop_metrics"]
+__all__ = ["Task", "example_batch", "make_task", "open_loop_metrics"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,6 +38,10 @@ class Task:
         (the policy-only part).
       closed_loop_fn: `closed_loop_fn(params) -> {'dev/AR[95:75]', ...}` host
         floats (closed-loop validation on `synthetic-dev`), or None.
+      example_batch: `example_batch() -> batch` with the tree, shapes and dtypes
+        of this host's training batches (values unused), available before the
+        data is: the loop compiles the train step on it while the data is
+        still being built. None: the first real batch compiles it.
     """
 
     init_params: Callable[[jax.Array], Any]
@@ -46,6 +51,7 @@ class Task:
     eval_batches: Callable[[], Iterable[tuple[Any, np.ndarray]]] | None
     export_params: Callable[[Any], Any] = lambda params: params
     closed_loop_fn: Callable[[Any], dict[str, float]] | None = None
+    example_batch: Callable[[], Any] | None = None
 
 
 def open_loop_metrics(params: Any, batch: Any, config: Any) -> dict[str, Any]:
@@ -168,8 +174,48 @@ def _carplan_functions(config: Any) -> tuple[Callable, LossFn, Callable, Callabl
     return init_params, loss_fn, eval_fn, export_params
 
 
+def _in_background(build: Callable[[], Any]) -> Callable[[], Any]:
+    """Starts `build()` in a daemon thread; the returned `get()` waits for its
+    result (or re-raises its exception)."""
+    result: dict[str, Any] = {}
+
+    def run():
+        try:
+            result["value"] = build()
+        except BaseException as e:  # noqa: BLE001 (re-raised by `get`)
+            result["error"] = e
+
+    thread = threading.Thread(target=run, name="carplan-data", daemon=True)
+    thread.start()
+
+    def get():
+        thread.join()
+        if "error" in result:
+            raise result["error"]
+        return result["value"]
+
+    return get
+
+
+def example_batch(config: Any) -> Any:
+    """An all-invalid `types.Batch` `(B, ...)` shaped like this host's training
+    batches (`B = train.batch_size / process count`), numpy."""
+    from carplan_jax import features, types  # noqa: PLC0415
+
+    b = config.train.batch_size // jax.process_count()
+    one = types.Batch(
+        features=features.dummy_features(config.features),
+        targets=features.dummy_targets(config.features),
+    )
+    return data.stack([one] * b)
+
+
 def make_task(
-    config: Any, *, cache_dir: str | None = None, progress: bool = False
+    config: Any,
+    *,
+    cache_dir: str | None = None,
+    progress: bool = False,
+    background: bool = False,
 ) -> Task:
     """The CarPLAN task: `policy.init_train` params, `losses.compute_loss`, data.
 
@@ -177,14 +223,26 @@ def make_task(
       config: the experiment config.
       cache_dir: overrides `train.cache_dir` (None: use the config's).
       progress: progress bars while the data is built (a sample store written).
+      background: build synthetic data in a background thread (the task's data
+        functions wait for it, and raise its errors), so that the caller can
+        compile meanwhile. Data read from files (`shards`, `womd`) is always
+        read here, so that a bad path fails at once.
     """
     tcfg = config.train
-    run_data = data.make_run_data(
-        tcfg,
-        config.features,
-        cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
-        progress=progress,
-    )
+
+    def build():
+        return data.make_run_data(
+            tcfg,
+            config.features,
+            cache_dir=tcfg.cache_dir if cache_dir is None else cache_dir,
+            progress=progress,
+        )
+
+    if background and tcfg.data_source == "synthetic":
+        get_data = _in_background(build)
+    else:
+        built = build()
+        get_data = lambda: built  # noqa: E731
     init_params, loss_fn, eval_fn, export_params = _carplan_functions(config)
 
     closed_loop_fn = None
@@ -211,7 +269,8 @@ def make_task(
         init_params=init_params,
         loss_fn=loss_fn,
         eval_fn=eval_fn,
-        train_batches=run_data.train_batches,
-        eval_batches=run_data.eval_batches,
+        train_batches=lambda start_step: get_data().train_batches(start_step),
+        eval_batches=lambda: get_data().eval_batches(),
         export_params=export_params,
+        example_batch=lambda: example_batch(config),
     )

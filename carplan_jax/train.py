@@ -23,6 +23,7 @@ schema (`TrainConfig`, `OptimConfig`) in `config`.
 from __future__ import annotations
 
 import collections
+import concurrent.futures
 import dataclasses
 import json
 import math
@@ -350,7 +351,10 @@ def train(
         )
     if task is None:
         # A sample store written on first use takes minutes to hours: a bar.
-        task = make_task(config, progress=progress and jax.process_index() == 0)
+        # Synthetic data is built in a thread while the programs compile.
+        task = make_task(
+            config, progress=progress and jax.process_index() == 0, background=True
+        )
 
     programs = _programs(
         task,
@@ -412,6 +416,22 @@ def _run(
     if latest is not None:
         saved_cfg = checkpointing.restore_config(manager, latest)
         notes = check_resume_config(saved_cfg, cfg_dict)
+
+    def put(batch):
+        return parallel.shard_batch(batch, mesh)
+
+    end = tcfg.num_steps if stop_after is None else min(stop_after, tcfg.num_steps)
+    step_compiled = None
+    if task.example_batch is not None and (latest or 0) < end:
+        # The step compiles in a thread, on an example batch, while the state
+        # is initialised or restored and the data may still be being built:
+        # the first real batch then finds the program compiled.
+        pool = concurrent.futures.ThreadPoolExecutor(1, "carplan-compile")
+        step_compiled = pool.submit(
+            lambda: step_fn.lower(abstract, put(task.example_batch())).compile()
+        )
+        pool.shutdown(wait=False)
+    if latest is not None:
         state, _, data_state = checkpointing.restore(manager, latest, abstract)
         start_step = int(data_state.get("step", int(state.step)))
     else:
@@ -423,9 +443,8 @@ def _run(
     log = _JsonLog(workdir / "log.jsonl", latest) if is_main else None
     if log is not None and latest is not None:
         log.write({"step": start_step, "event": "resume", "changes": notes})
-
-    def put(batch):
-        return parallel.shard_batch(batch, mesh)
+    if step_compiled is not None:
+        step_compiled.result()  # a failed compile raises here
 
     try:
         source = task.train_batches(start_step)
@@ -499,7 +518,6 @@ def _run(
         return val
 
     try:
-        end = tcfg.num_steps if stop_after is None else min(stop_after, tcfg.num_steps)
         while step < end:
             t0 = time.perf_counter()
             try:

@@ -41,7 +41,7 @@ def get_config() -> _config.ExperimentConfig:
         optim=_config.OptimConfig(learning_rate=3e-3, warmup_steps=0),
         # A small sample store (~10 generated episodes), 4 closed-loop dev
         # scenes, and programs compiled for compile speed (the run is mostly
-        # compilation): a fresh clone's first step after ~90 s on 2 CPU cores.
+        # compilation): a fresh clone's first step after ~55 s on 2 CPU cores.
         train=_config.TrainConfig(
             batch_size=4,
             num_steps=10,

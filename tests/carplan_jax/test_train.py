@@ -434,6 +434,81 @@ def test_a_sample_store_written_at_start_shows_a_progress_bar(
     assert asked == [True, False]
 
 
+def test_the_train_step_compiles_before_the_data_is_needed(tmp_path):
+    config = ToyConfig()
+    base = toy_task(config)
+    traces, traces_when_data_asked = [], []
+
+    def loss_fn(params, batch, key):
+        traces.append(1)  # once per trace of the train step
+        return base.loss_fn(params, batch, key)
+
+    def train_batches(start_step):
+        traces_when_data_asked.append(len(traces))
+        return base.train_batches(start_step)
+
+    def example_batch():  # the tree, shapes and dtypes of a batch; values unused
+        return jax.tree.map(np.zeros_like, next(base.train_batches(0)))
+
+    task = dataclasses.replace(
+        base, loss_fn=loss_fn, train_batches=train_batches, example_batch=example_batch
+    )
+    train.train(config, tmp_path / "a", task=task, progress=False, stop_after=6)
+    train.train(config, tmp_path / "a", task=task, progress=False)  # resumed
+    # Compiled on the example before the data was asked for, in both runs;
+    # the real batches found that program (no second trace).
+    assert traces_when_data_asked == [1, 1]
+    assert len(traces) == 1
+    # The same losses as a run that compiles on its first real batch.
+    train.train(config, tmp_path / "b", task=base, progress=False)
+    assert _train_losses(tmp_path / "a") == _train_losses(tmp_path / "b")
+
+
+def test_background_data_errors_reach_the_loop(tmp_path, monkeypatch):
+    started = []
+
+    def broken(*args, **kwargs):
+        started.append(1)
+        raise data.DataError("broken generator")
+
+    monkeypatch.setattr(data, "make_run_data", broken)
+    sets = [f"train.cache_dir={tmp_path}"]
+    task = task_lib.make_task(_config.load_config("tiny", sets), background=True)
+    with pytest.raises(data.DataError, match="broken generator"):
+        task.train_batches(0)
+    assert started == [1]
+    with pytest.raises(data.DataError, match="broken generator"):
+        task.eval_batches()
+    assert started == [1]  # built (here: failed) once
+    # In a run: the loop's error, after the step compiled on the example batch.
+    toy = toy_task(ToyConfig())
+    late = dataclasses.replace(
+        toy,
+        train_batches=task.train_batches,
+        example_batch=lambda: next(toy.train_batches(0)),
+    )
+    with pytest.raises(train.TrainingError, match="cannot read the training data"):
+        train.train(ToyConfig(), tmp_path / "run", task=late, progress=False)
+    # Data read from files is never deferred: a bad path fails at once.
+    files = [*sets, "train.data_source=shards", "train.data_path=/nonexistent/x"]
+    with pytest.raises(data.DataError, match="broken generator"):
+        task_lib.make_task(_config.load_config("tiny", files), background=True)
+
+
+def test_the_carplan_example_batch_is_shaped_like_its_training_batches(tmp_path):
+    sets = ["train.train_samples=8", "train.eval_size=0", f"train.cache_dir={tmp_path}"]
+    task = task_lib.make_task(_config.load_config("tiny", sets), background=True)
+    example = task.example_batch()  # before the data is there
+    real = next(task.train_batches(0))
+
+    def signature(batch):
+        return [(np.shape(x), np.asarray(x).dtype) for x in jax.tree.leaves(batch)]
+
+    assert jax.tree.structure(example) == jax.tree.structure(real)
+    assert signature(example) == signature(real)
+    assert len(signature(real)) > 20
+
+
 def test_make_task_hands_out_one_set_of_functions_per_config(tmp_path):
     sets = ["train.train_samples=0", "train.synthetic_pool=2", "train.eval_size=0"]
     sets.append(f"train.cache_dir={tmp_path}")
