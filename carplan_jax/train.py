@@ -324,7 +324,8 @@ def train(
       config: an `ExperimentConfig` (or any config whose `train` / `optim`
         sections carry the fields of `config.TrainConfig` / `OptimConfig`).
       workdir: run directory; an existing checkpoint there is resumed.
-      task: the model/data parts (default: `make_task(config)`).
+      task: the model/data parts (default: `make_task(config)`, its synthetic
+        data built in a background thread while the programs compile).
       progress: show a tqdm progress bar.
       num_devices: use only the first N local devices (default: all).
       stop_after: stop (with a final checkpoint) once this step is reached,
