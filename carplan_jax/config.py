@@ -307,6 +307,11 @@ class OptimConfig:
       decay_param_names: parameter leaf names that receive weight decay (the
         kernels of Dense/Conv/attention projections and stacked expert kernels).
         Biases, LayerNorm scales, embeddings and raw learned tensors are excluded.
+      flat: run the clip and AdamW on all parameters raveled into one vector
+        (`optim.make_optimizer`): the same update up to float rounding (the
+        global norm's summation order), a train step that compiles much faster
+        (XLA sees a few vector ops instead of ~20 per leaf, over hundreds of
+        leaves), and an optimizer state of one vector per moment.
     """
 
     learning_rate: float = 1e-3
@@ -319,6 +324,7 @@ class OptimConfig:
     eps: float = 1e-8
     grad_clip: float = 5.0
     decay_param_names: tuple[str, ...] = ("kernel",)
+    flat: bool = False
 
     def __post_init__(self):
         if not self.learning_rate > 0:

@@ -13,7 +13,9 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import optax
+from jax.flatten_util import ravel_pytree
 
 from carplan_jax.config import OptimConfig
 
@@ -88,10 +90,14 @@ def make_optimizer(
       total_steps: number of optimizer steps of the whole run.
 
     Returns:
-      `(tx, schedule)`: `tx = chain(clip_by_global_norm, adamw(schedule, mask))`.
+      `(tx, schedule)`: `tx = chain(clip_by_global_norm, adamw(schedule, mask))`,
+      over the parameter tree, or over the raveled parameters with
+      `config.flat` (`_flat_clip_adamw`: the same update up to rounding).
     """
     schedule = make_schedule(config, total_steps)
     names = tuple(config.decay_param_names)
+    if config.flat:
+        return _flat_clip_adamw(config, schedule, names), schedule
     parts = []
     if config.grad_clip > 0:
         parts.append(optax.clip_by_global_norm(config.grad_clip))
@@ -106,3 +112,46 @@ def make_optimizer(
         )
     )
     return optax.chain(*parts), schedule
+
+
+def _flat_clip_adamw(
+    config: OptimConfig, schedule: optax.Schedule, names: tuple[str, ...]
+) -> optax.GradientTransformation:
+    """Clip + AdamW on the parameters raveled into one vector.
+
+    optax's `adamw` is `chain(scale_by_adam, add_decayed_weights(wd, mask),
+    scale_by_learning_rate)`; here the same chain runs on one vector, the
+    decay mask a constant 0 / 1 vector multiplying the weight decay (masked-out
+    entries get `+ 0 * param`, i.e. nothing). The state holds one vector per
+    moment instead of one tree.
+    """
+
+    def chain(decay: Any) -> optax.GradientTransformation:
+        parts = []
+        if config.grad_clip > 0:
+            parts.append(optax.clip_by_global_norm(config.grad_clip))
+        parts += [
+            optax.scale_by_adam(b1=config.b1, b2=config.b2, eps=config.eps),
+            optax.add_decayed_weights(decay),
+            optax.scale_by_learning_rate(schedule),
+        ]
+        return optax.chain(*parts)
+
+    def init(params):
+        return chain(0.0).init(ravel_pytree(params)[0])
+
+    def update(updates, state, params=None):
+        if params is None:
+            raise ValueError("the flat AdamW needs the params (weight decay)")
+        flat_updates, unravel = ravel_pytree(updates)
+        flat_params, _ = ravel_pytree(params)
+        mask = jax.tree.map(
+            lambda p, keep: jnp.full(jnp.shape(p), keep, flat_params.dtype),
+            params,
+            decay_mask(params, names),
+        )
+        decay = config.weight_decay * ravel_pytree(mask)[0]
+        flat_updates, state = chain(decay).update(flat_updates, state, flat_params)
+        return unravel(flat_updates), state
+
+    return optax.GradientTransformation(init, update)

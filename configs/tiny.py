@@ -38,7 +38,9 @@ def get_config() -> _config.ExperimentConfig:
             num_edge_points=32,
         ),
         augment=_config.AugmentConfig(perturb_prob=0.5),
-        optim=_config.OptimConfig(learning_rate=3e-3, warmup_steps=0),
+        # The optimizer on one raveled vector: the train step compiles ~30 %
+        # faster (`OptimConfig.flat`).
+        optim=_config.OptimConfig(learning_rate=3e-3, warmup_steps=0, flat=True),
         # A small sample store (~10 generated episodes), 4 closed-loop dev
         # scenes, and programs compiled for compile speed (the run is mostly
         # compilation): a fresh clone's first step after ~55 s on 2 CPU cores.

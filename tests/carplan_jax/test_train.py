@@ -18,6 +18,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from carplan_jax import (
@@ -202,14 +203,50 @@ def test_decay_mask_excludes_biases_norms_embeddings():
     assert mask["query"] is False
 
 
-def test_weight_decay_only_touches_masked_leaves():
-    cfg = optim.OptimConfig(learning_rate=0.1, weight_decay=0.5, warmup_steps=0)
+@pytest.mark.parametrize("flat", [False, True])
+def test_weight_decay_only_touches_masked_leaves(flat):
+    cfg = optim.OptimConfig(
+        learning_rate=0.1, weight_decay=0.5, warmup_steps=0, flat=flat
+    )
     tx, _ = optim.make_optimizer(cfg, 10)
     params = {"d": {"kernel": jnp.ones((2, 2)), "bias": jnp.ones(2)}}
     zeros = jax.tree.map(jnp.zeros_like, params)
     updates, _ = tx.update(zeros, tx.init(params), params)
     assert float(jnp.abs(updates["d"]["bias"]).max()) == 0.0
     assert float(updates["d"]["kernel"][0, 0]) < 0.0
+
+
+def test_the_flat_optimizer_makes_the_tree_optimizers_updates():
+    params = {
+        "dense": {"kernel": jnp.full((3, 4), 0.5), "bias": jnp.full(4, -0.2)},
+        "ln": {"scale": jnp.ones(4)},
+        "embed": {"embedding": jnp.full((5, 4), 0.3)},
+        "experts": {"kernel": jnp.full((2, 4, 8), -0.4)},
+    }
+    # Decay strong enough to show, clipping active on the large steps.
+    base = dict(learning_rate=0.05, weight_decay=0.3, warmup_steps=2, grad_clip=2.0)
+    trees, flats = [], []
+    for flat, out in ((False, trees), (True, flats)):
+        tx, _ = optim.make_optimizer(optim.OptimConfig(**base, flat=flat), 20)
+        p, state = params, tx.init(params)
+        rng = np.random.default_rng(0)
+        update = jax.jit(tx.update)
+        for step in range(8):
+            scale = 100.0 if step % 3 == 0 else 0.1
+            grads = jax.tree.map(
+                lambda x, s=scale, g=rng: jnp.asarray(s * g.normal(size=x.shape)), p
+            )
+            updates, state = update(grads, state, p)
+            p = optax.apply_updates(p, updates)
+            out.append(p)
+        if flat:  # one vector per moment, not one tree
+            assert len(jax.tree.leaves(state)) <= 4
+    for step, (a, b) in enumerate(zip(trees, flats, strict=True)):
+        assert jax.tree.structure(a) == jax.tree.structure(b)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+            np.testing.assert_allclose(y, x, rtol=1e-5, atol=1e-6, err_msg=str(step))
+    moved = jax.tree.map(lambda x, y: float(jnp.abs(x - y).max()), params, trees[-1])
+    assert min(jax.tree.leaves(moved)) > 1e-3  # every leaf took real steps
 
 
 def test_schedule_warmup_then_cosine():
