@@ -30,6 +30,10 @@ import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from bench._machine import cpu_model  # noqa: E402
 
 
 def _first_step_logged(log: pathlib.Path) -> bool:
@@ -84,16 +88,6 @@ def time_tiny_start(src: pathlib.Path, steps: int = 4) -> dict[str, float]:
     return {"first_step_s": first, "total_s": total}
 
 
-def _cpu_name() -> str:
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeat", type=int, default=1, help="runs per checkout")
@@ -108,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, src in srcs.items():  # alternately: same conditions
             runs[name].append(time_tiny_start(src, args.steps))
     out: dict[str, object] = {
-        "machine": _cpu_name(),
+        "machine": cpu_model(),
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
     }

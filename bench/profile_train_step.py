@@ -24,7 +24,6 @@ import gzip
 import json
 import os
 import pathlib
-import platform
 import re
 import sys
 import tempfile
@@ -40,6 +39,7 @@ if str(ROOT) not in sys.path:
 
 import flax.linen as nn  # noqa: E402
 
+from bench._machine import cpu_model  # noqa: E402
 from carplan_jax import config as _config  # noqa: E402
 from carplan_jax import policy  # noqa: E402
 from carplan_jax import task as task_lib  # noqa: E402
@@ -115,16 +115,6 @@ def _top_ops(fn, args, hlo_text: str, top: int) -> list[dict]:
     return rows
 
 
-def _cpu_model() -> str:
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="cpu")
@@ -176,7 +166,7 @@ def main(argv=None) -> int:
         "config": args.config,
         "batch": args.batch,
         "repeats": args.repeats,
-        "machine": f"{_cpu_model()}, {os.cpu_count()} CPUs",
+        "machine": f"{cpu_model()}, {os.cpu_count()} CPUs",
         "jax": jax.__version__,
         "devices": str(jax.devices()),
     }

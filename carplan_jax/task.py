@@ -174,7 +174,7 @@ def _carplan_functions(config: Any) -> tuple[Callable, LossFn, Callable, Callabl
     return init_params, loss_fn, eval_fn, export_params
 
 
-def _in_background(build: Callable[[], Any]) -> Callable[[], Any]:
+def in_background(build: Callable[[], Any], name: str) -> Callable[[], Any]:
     """Starts `build()` in a daemon thread; the returned `get()` waits for its
     result (or re-raises its exception)."""
     result: dict[str, Any] = {}
@@ -185,7 +185,8 @@ def _in_background(build: Callable[[], Any]) -> Callable[[], Any]:
         except BaseException as e:  # noqa: BLE001 (re-raised by `get`)
             result["error"] = e
 
-    thread = threading.Thread(target=run, name="carplan-data", daemon=True)
+    # A daemon: a failed run does not wait at exit for a store build of hours.
+    thread = threading.Thread(target=run, name=name, daemon=True)
     thread.start()
 
     def get():
@@ -239,7 +240,7 @@ def make_task(
         )
 
     if background and tcfg.data_source == "synthetic":
-        get_data = _in_background(build)
+        get_data = in_background(build, "carplan-data")
     else:
         built = build()
         get_data = lambda: built  # noqa: E731

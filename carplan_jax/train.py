@@ -23,7 +23,6 @@ schema (`TrainConfig`, `OptimConfig`) in `config`.
 from __future__ import annotations
 
 import collections
-import concurrent.futures
 import dataclasses
 import json
 import math
@@ -38,7 +37,7 @@ import numpy as np
 
 from carplan_jax import checkpointing, data, optim, parallel, train_state, xla_options
 from carplan_jax.config import TrainConfig
-from carplan_jax.task import Task, make_task
+from carplan_jax.task import Task, in_background, make_task
 from carplan_jax.train_step import jit_train_step, make_train_step
 
 __all__ = [
@@ -427,11 +426,10 @@ def _run(
         # The step compiles in a thread, on an example batch, while the state
         # is initialised or restored and the data may still be being built:
         # the first real batch then finds the program compiled.
-        pool = concurrent.futures.ThreadPoolExecutor(1, "carplan-compile")
-        step_compiled = pool.submit(
-            lambda: step_fn.lower(abstract, put(task.example_batch())).compile()
+        step_compiled = in_background(
+            lambda: step_fn.lower(abstract, put(task.example_batch())).compile(),
+            "carplan-compile",
         )
-        pool.shutdown(wait=False)
     if latest is not None:
         state, _, data_state = checkpointing.restore(manager, latest, abstract)
         start_step = int(data_state.get("step", int(state.step)))
@@ -445,7 +443,7 @@ def _run(
     if log is not None and latest is not None:
         log.write({"step": start_step, "event": "resume", "changes": notes})
     if step_compiled is not None:
-        step_compiled.result()  # a failed compile raises here
+        step_compiled()  # a failed compile raises here
 
     try:
         source = task.train_batches(start_step)
