@@ -1,10 +1,12 @@
-"""The `carplan` command: train, eval, demo, ablate.
+"""The `carplan` command: train, eval, export, demo, ablate.
 
 carplan train --config cpu --workdir runs/cpu [--set k=v] [--steps N]
 carplan eval --checkpoint runs/cpu --data synthetic-val [--num N]
              [--agents idm|log|both] [--replan-every 1] [--out runs/cpu/eval]
              [--no-breakdown]   # results.md ends with a failure breakdown
              [--post-process off|on|both]  # hybrid rule-based candidate selection
+carplan export runs/cpu [--out DIR] [--step N]  # the dev-selected policy, also of
+                                                # a run stopped part-way
 carplan demo [--out runs/demo]          # the README's main job, no download
 carplan ablate --table A --workdir runs/ablate_A [--seeds 0,1,2] [--steps N]
 """
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import pathlib
 import sys
 import time
@@ -311,6 +314,40 @@ def _params_digest(params) -> str:
     return h.hexdigest()[:16]
 
 
+def _logged_validation(workdir: pathlib.Path, step: int) -> dict[str, float]:
+    """The `val` entry of `workdir/log.jsonl` at `step` ({} when none)."""
+    log = workdir / "log.jsonl"
+    if not log.exists():
+        return {}
+    found: dict[str, float] = {}
+    for line in log.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by a kill
+        if entry.get("event") == "val" and entry.get("step") == step:
+            found = entry  # the last one: a resumed run may log a step twice
+    return found
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """Exports a run's selected (or a given) checkpoint as a policy directory."""
+    from carplan_jax import train
+
+    workdir = pathlib.Path(args.workdir)
+    try:
+        path, step = train.export_selected_policy(workdir, args.out, step=args.step)
+    except train.TrainingError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    how = "requested" if args.step is not None else "selected"
+    val = _logged_validation(workdir, step)
+    keys = ("dev/AR[95:75]", "dev/OR", "dev/CR", "val/ade", "val/fde")
+    shown = ", ".join(f"{k} {val[k]:.2f}" for k in keys if k in val)
+    print(f"exported step {step} ({how}{': ' + shown if shown else ''}) to {path}")
+    return 0
+
+
 def run_demo(args: argparse.Namespace) -> int:
     """Train briefly (or use the shipped checkpoint), evaluate, print, write a GIF."""
     from carplan_jax import train_cli
@@ -415,6 +452,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep the scenarios already in the episode logs (same runs only)",
     )
     ev.add_argument("--quiet", action="store_true")
+    ex = sub.add_parser(
+        "export",
+        help="export a run's dev-selected (or a given) checkpoint as a policy, "
+        "also of a run stopped part-way",
+    )
+    ex.add_argument("workdir", help="a `carplan train` workdir")
+    ex.add_argument("--out", default=None, help="default: <workdir>/policy_best")
+    ex.add_argument(
+        "--step", type=int, default=None, help="a kept checkpoint's step instead"
+    )
     demo = sub.add_parser("demo", help="train briefly, evaluate, write a GIF")
     demo.add_argument("--out", default="runs/demo")
     demo.add_argument("--config", default="cpu")
@@ -448,6 +495,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "eval":
             return run_eval(args)
+        if args.command == "export":
+            return run_export(args)
         if args.command == "ablate":
             from carplan_jax import ablate  # noqa: PLC0415
 

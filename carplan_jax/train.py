@@ -642,32 +642,48 @@ def selection_metric(cfg_dict: dict[str, Any]) -> tuple[str, str]:
 
 
 def export_selected_policy(
-    workdir: str | os.PathLike, out: str | os.PathLike | None = None
+    workdir: str | os.PathLike,
+    out: str | os.PathLike | None = None,
+    step: int | None = None,
 ) -> tuple[pathlib.Path, int]:
     """Exports the policy of the run's best kept checkpoint by its validation metric.
 
     With closed-loop validation that is the highest dev AR[95:75] (the model
     selection of the recipe); otherwise the lowest `train.best_metric`. Falls back
-    to the latest checkpoint when none was validated.
+    to the latest checkpoint when none was validated. Works on a finished run and
+    on one stopped part-way (killed, or still running: the checkpoints are opened
+    read-only).
 
     Args:
       workdir: a `train` workdir (with `config.json` and `checkpoints/`).
       out: export directory (default `workdir/policy_best`).
+      step: export this kept checkpoint instead of the selected one.
 
     Returns:
-      `(export directory, selected step)`.
+      `(export directory, exported step)`.
 
     Raises:
-      TrainingError: no checkpoint in `workdir`.
+      TrainingError: no checkpoint in `workdir`, or `step` is not kept there.
     """
     workdir = pathlib.Path(workdir).absolute()
+    if not ((workdir / "config.json").is_file() and (workdir / "checkpoints").is_dir()):
+        raise TrainingError(
+            f"{workdir} is not a train workdir (it has no config.json and checkpoints/)"
+        )
     cfg_dict = json.loads((workdir / "config.json").read_text())
     metric, mode = selection_metric(cfg_dict)
     manager = checkpointing.open_manager(
         workdir / "checkpoints", best_metric=metric, best_mode=mode, read_only=True
     )
     try:
-        step = checkpointing.best_step(manager, metric, mode)
+        kept = checkpointing.all_steps(manager)
+        if step is not None and int(step) not in kept:
+            raise TrainingError(
+                f"step {step} is not a kept checkpoint of {workdir / 'checkpoints'} "
+                f"(kept: {kept or 'none'})"
+            )
+        if step is None:
+            step = checkpointing.best_step(manager, metric, mode)
         if step is None:
             step = checkpointing.latest_step(manager)
         if step is None:

@@ -369,6 +369,51 @@ def test_train_loop_logs_checkpoints_validates_and_exports(tmp_path):
     assert 0.0 <= summary["input_share"] < 1.0 and summary["samples_per_s"] > 0
 
 
+def test_export_command_exports_the_selected_or_a_given_step_of_a_stopped_run(
+    tmp_path, capsys
+):
+    from carplan_jax import cli  # noqa: PLC0415
+
+    config = ToyConfig()
+    run = tmp_path / "run"
+    # Stopped part-way (as a killed run is): checkpoints 4 and 8, no export yet.
+    train.train(config, run, task=toy_task(config), progress=False, stop_after=8)
+    assert not (run / "policy_best").exists()
+    mngr = checkpointing.open_manager(run / "checkpoints", read_only=True)
+    assert checkpointing.all_steps(mngr) == [4, 8]
+    best = checkpointing.best_step(mngr)
+    by_step = {k: checkpointing.restore_params(mngr, k)[0] for k in (4, 8)}
+    mngr.close()
+    assert cli.main(["export", str(run)]) == 0
+    out = capsys.readouterr().out
+    assert f"exported step {best} (selected: val/ade " in out
+    assert str(run / "policy_best") in out
+    params, cfg = checkpointing.load_policy(run / "policy_best")
+    # (the toy's training params are exported as they are; CarPLAN's lose the
+    # train-only heads in `export_policy`)
+    np.testing.assert_array_equal(
+        params["dense"]["kernel"], by_step[best]["dense"]["kernel"]
+    )
+    assert cfg["train"]["num_steps"] == 12
+    # A given kept step, to a given directory.
+    assert (
+        cli.main(["export", str(run), "--step", "4", "--out", str(tmp_path / "p4")])
+        == 0
+    )
+    assert "exported step 4 (requested: val/ade " in capsys.readouterr().out
+    params4, _ = checkpointing.load_policy(tmp_path / "p4")
+    kernel4 = params4["dense"]["kernel"]
+    np.testing.assert_array_equal(kernel4, by_step[4]["dense"]["kernel"])
+    assert not np.array_equal(kernel4, by_step[8]["dense"]["kernel"])
+    # Clear errors: a step that is not kept, a directory that is not a run.
+    assert cli.main(["export", str(run), "--step", "5"]) == 1
+    err = capsys.readouterr().err
+    assert "step 5 is not a kept checkpoint" in err and "[4, 8]" in err
+    assert cli.main(["export", str(tmp_path / "p4")]) == 1
+    assert "is not a train workdir" in capsys.readouterr().err
+    assert not (tmp_path / "p4" / "checkpoints").exists()
+
+
 def test_resume_continues_exactly(tmp_path):
     config = ToyConfig()
     full, part = tmp_path / "full", tmp_path / "part"
