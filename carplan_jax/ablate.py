@@ -596,14 +596,10 @@ def _selected_open_loop(
     rdir: pathlib.Path, summary: Mapping[str, Any]
 ) -> dict[str, float]:
     """Open-loop validation metrics of the selected checkpoint (logged at its step)."""
-    step = summary.get("selected_step")
-    log = rdir / "log.jsonl"
-    found: dict[str, float] = {}
-    if log.exists():
-        for line in log.read_text().splitlines():
-            entry = json.loads(line)
-            if entry.get("event") == "val" and entry.get("step") == step:
-                found = {k: entry[k] for k in OPEN_LOOP_KEYS if k in entry}
+    from carplan_jax import train  # noqa: PLC0415
+
+    entry = train.logged_validation(rdir, summary.get("selected_step"))
+    found = {k: entry[k] for k in OPEN_LOOP_KEYS if k in entry}
     if not found:  # no validation at the selected step: the run's last one
         val = summary.get("val") or {}
         found = {k: val[k] for k in OPEN_LOOP_KEYS if k in val}

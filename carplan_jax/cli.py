@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import pathlib
 import sys
 import time
@@ -314,22 +313,6 @@ def _params_digest(params) -> str:
     return h.hexdigest()[:16]
 
 
-def _logged_validation(workdir: pathlib.Path, step: int) -> dict[str, float]:
-    """The `val` entry of `workdir/log.jsonl` at `step` ({} when none)."""
-    log = workdir / "log.jsonl"
-    if not log.exists():
-        return {}
-    found: dict[str, float] = {}
-    for line in log.read_text().splitlines():
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # a line cut by a kill
-        if entry.get("event") == "val" and entry.get("step") == step:
-            found = entry  # the last one: a resumed run may log a step twice
-    return found
-
-
 def run_export(args: argparse.Namespace) -> int:
     """Exports a run's selected (or a given) checkpoint as a policy directory."""
     from carplan_jax import train
@@ -341,7 +324,7 @@ def run_export(args: argparse.Namespace) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 1
     how = "requested" if args.step is not None else "selected"
-    val = _logged_validation(workdir, step)
+    val = train.logged_validation(workdir, step)
     keys = ("dev/AR[95:75]", "dev/OR", "dev/CR", "val/ade", "val/fde")
     shown = ", ".join(f"{k} {val[k]:.2f}" for k in keys if k in val)
     print(f"exported step {step} ({how}{': ' + shown if shown else ''}) to {path}")

@@ -3,7 +3,9 @@
 `train(config, workdir)` runs (or resumes) a run in `workdir`:
 
   workdir/config.json     the experiment config of the run
-  workdir/log.jsonl       one JSON object per logged train step / validation
+  workdir/log.jsonl       one JSON object per logged train step / validation,
+                          and a `start` entry per started or resumed part: the
+                          code commit, library versions, machine (`provenance`)
   workdir/checkpoints/    orbax checkpoints (last N + best by validation)
   workdir/policy/         policy-only export at the end (`checkpointing.load_policy`)
   workdir/policy_best/    the same for the best checkpoint by validation (closed
@@ -35,7 +37,15 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from carplan_jax import checkpointing, data, optim, parallel, train_state, xla_options
+from carplan_jax import (
+    checkpointing,
+    data,
+    optim,
+    parallel,
+    provenance,
+    train_state,
+    xla_options,
+)
 from carplan_jax.config import TrainConfig
 from carplan_jax.task import Task, in_background, make_task
 from carplan_jax.train_step import jit_train_step, make_train_step
@@ -50,6 +60,7 @@ __all__ = [
     "config_differences",
     "config_to_dict",
     "export_selected_policy",
+    "logged_validation",
     "make_task",
     "selection_metric",
     "train",
@@ -440,6 +451,11 @@ def _run(
     if is_main:
         (workdir / "config.json").write_text(json.dumps(cfg_dict, indent=2))
     log = _JsonLog(workdir / "log.jsonl", latest) if is_main else None
+    if log is not None:
+        # Which code, libraries and machine train this part of the run.
+        log.write(
+            {"step": start_step, "event": "start", "provenance": provenance.collect()}
+        )
     if log is not None and latest is not None:
         log.write({"step": start_step, "event": "resume", "changes": notes})
     if step_compiled is not None:
@@ -629,6 +645,26 @@ def _run(
         )
         log.close()
     return summary
+
+
+def logged_validation(workdir: str | os.PathLike, step: int | None) -> dict[str, Any]:
+    """The `val` entry of `workdir/log.jsonl` at `step` ({} when there is none).
+
+    The last one when a resumed run logged the step twice; lines cut by a kill
+    are skipped.
+    """
+    log = pathlib.Path(workdir) / "log.jsonl"
+    found: dict[str, Any] = {}
+    if step is None or not log.exists():
+        return found
+    for line in log.read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if entry.get("event") == "val" and entry.get("step") == step:
+            found = entry
+    return found
 
 
 def selection_metric(cfg_dict: dict[str, Any]) -> tuple[str, str]:

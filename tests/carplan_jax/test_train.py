@@ -26,6 +26,7 @@ from carplan_jax import (
     data,
     optim,
     parallel,
+    provenance,
     train,
     train_cli,
     train_state,
@@ -426,6 +427,16 @@ def test_resume_continues_exactly(tmp_path):
     assert summary["resumed_from"] == 6 and summary["step"] == 12
     log = _read_log(part)
     assert [e["event"] for e in log].count("resume") == 1
+    # Each part of the run records the code, libraries and machine that ran it.
+    starts = [e for e in log if e["event"] == "start"]
+    assert [e["step"] for e in starts] == [0, 6]
+    record = starts[-1]["provenance"]
+    assert record == provenance.collect()
+    assert record["versions"]["jax"] == jax.__version__
+    assert record["backend"] == "cpu" and record["device_count"] == jax.device_count()
+    assert record["cpu"] and record["platform"]
+    if record["commit"] is not None:  # a git checkout (CI clones one)
+        assert len(record["commit"]) == 40 and isinstance(record["dirty"], bool)
     a, b = _train_losses(full), _train_losses(part)
     assert sorted(b) == list(range(1, 13))
     assert a == b
