@@ -163,6 +163,13 @@ def run_eval(args: argparse.Namespace) -> int:
     from waymax_lite import distributed
 
     distributed.maybe_initialize_distributed()
+    run_dir = pathlib.Path(args.checkpoint)
+    if (run_dir / "policy").is_dir() and (run_dir / "policy_best").is_dir():
+        print(
+            f"evaluating {run_dir / 'policy'} (the run's last step); the dev-selected "
+            f"checkpoint is {run_dir / 'policy_best'}",
+            file=sys.stderr,
+        )
     loaded, config = evaluate.load_checkpoint(args.checkpoint, predictor=True)
     params, predictor = evaluate.split_params(loaded)
     scenes = Scenes(args.data, args.num)

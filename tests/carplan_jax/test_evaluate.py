@@ -73,15 +73,16 @@ def test_pp_set_overrides_post_processing_settings(tmp_path, tiny, capsys):
 
 def test_eval_command_writes_results_and_gif(tmp_path, tiny, capsys):
     cfg, params = tiny
-    export = checkpointing.export_policy(
-        params, tmp_path / "policy", _config.to_dict(cfg)
-    )
+    # A run directory with both exports: eval reads `policy/` and says so.
+    run = tmp_path / "run"
+    checkpointing.export_policy(params, run / "policy", _config.to_dict(cfg))
+    checkpointing.export_policy(params, run / "policy_best", _config.to_dict(cfg))
     out = tmp_path / "eval"
     rc = cli.main(
         [
             "eval",
             "--checkpoint",
-            str(export),
+            str(run),
             "--data",
             "synthetic-val",
             "--num",
@@ -100,7 +101,10 @@ def test_eval_command_writes_results_and_gif(tmp_path, tiny, capsys):
         ]
     )
     assert rc == 0
-    text = capsys.readouterr().out
+    captured = capsys.readouterr()
+    text = captured.out
+    assert f"evaluating {run / 'policy'} (the run's last step)" in captured.err
+    assert f"the dev-selected checkpoint is {run / 'policy_best'}" in captured.err
     assert "| tiny CarPLAN (reactive) |" in text and "| stationary (reactive) |" in text
     payload = json.loads((out / "results.json").read_text())
     records = payload["runs"]
