@@ -33,8 +33,6 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from bench._machine import cpu_model  # noqa: E402
-
 
 def _first_step_logged(log: pathlib.Path) -> bool:
     if not log.exists():
@@ -101,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(args.repeat):
         for name, src in srcs.items():  # alternately: same conditions
             runs[name].append(time_tiny_start(src, args.steps))
+    # Imported after the timed runs: this process stays light while they run.
+    from carplan_jax.provenance import cpu_model  # noqa: PLC0415
+
     out: dict[str, object] = {
         "machine": cpu_model(),
         "cpus": os.cpu_count(),

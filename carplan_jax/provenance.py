@@ -16,7 +16,7 @@ import subprocess
 import sys
 from typing import Any
 
-__all__ = ["collect", "code_version"]
+__all__ = ["code_version", "collect", "cpu_model"]
 
 _PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy")
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -48,7 +48,8 @@ def code_version() -> dict[str, Any]:
     return {"commit": commit, "dirty": None if status is None else bool(status)}
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
+    """The CPU's model name (`/proc/cpuinfo`), else what `platform` knows."""
     try:
         for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
@@ -73,7 +74,7 @@ def collect() -> dict[str, Any]:
         **code_version(),
         "versions": {"python": sys.version.split()[0], **versions},
         "platform": platform.platform(),
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "backend": jax.default_backend(),
         "device_kind": devices[0].device_kind if devices else None,
         "device_count": jax.device_count(),
