@@ -9,6 +9,7 @@ returning an `ExperimentConfig`. They round-trip through JSON (`to_dict` /
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import pathlib
 import runpy
@@ -141,6 +142,11 @@ class ModelConfig:
       router_norm: LayerNorm on the router features before the gate.
       traj_smoothing: sigma [steps] of the fixed Gaussian time filter on the
         trajectory head's outputs (0 = off, as trained before it existed).
+      points_hidden: first hidden width h of the PointNets over map-piece and
+        reference-line points (h -> 2h -> D per point); PLUTO's 128 is the
+        default, which a saved config without the field selects.
+      points_fill_padding: those PointNets give padded points the first valid
+        point's input and max-pool plain (`layers.PointsEncoder.fill_padding`).
     """
 
     dim: int = 128
@@ -170,6 +176,8 @@ class ModelConfig:
     route_embedding: bool = False
     router_norm: bool = False
     traj_smoothing: float = 0.0
+    points_hidden: int = 128
+    points_fill_padding: bool = False
 
     def __post_init__(self):
         for name in (
@@ -184,6 +192,7 @@ class ModelConfig:
             "expert_hidden",
             "dense_swiglu_hidden",
             "fourier_bands",
+            "points_hidden",
         ):
             _check_positive_int(self, name)
         if self.dim % self.num_heads:
@@ -613,13 +622,15 @@ def _override_one(cfg: Any, parts: list[str], raw: str, full_key: str) -> Any:
     return dataclasses.replace(cfg, **{head: _parse_value(raw, current, full_key)})
 
 
-PRESETS = ("paper", "cpu", "tiny")
+# Presets are the modules `configs/<name>.py`; `cpu_v1` is the first version of
+# `cpu` (what the shipped checkpoints were trained with).
+PRESETS = ("paper", "cpu", "cpu_v1", "tiny")
 
 
 def load_config(
     name_or_path: str = "paper", overrides: Sequence[str] = ()
 ) -> ExperimentConfig:
-    """Loads a preset name ('paper', 'cpu', 'tiny'), a `.py` file defining
+    """Loads a preset name (`PRESETS`), a `.py` file defining
     `get_config()`, or a `.json` file written by `to_json`; then applies
     `overrides`.
 
@@ -634,13 +645,7 @@ def load_config(
     elif path.suffix == ".py" and path.stem in PRESETS and not path.exists():
         name_or_path = path.stem
     if name_or_path in PRESETS:
-        if name_or_path == "paper":
-            from configs import paper as module
-        elif name_or_path == "cpu":
-            from configs import cpu as module
-        else:
-            from configs import tiny as module
-        cfg = module.get_config()
+        cfg = importlib.import_module(f"configs.{name_or_path}").get_config()
     else:
         path = pathlib.Path(name_or_path)
         if not path.exists():

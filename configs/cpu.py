@@ -1,4 +1,11 @@
-"""A model that trains to a useful policy on a 2-core CPU in under an hour.
+"""A model that trains to a useful policy on a 2-core CPU (version 2 of `cpu`).
+
+The sizes of `cpu_v1` with cheaper point encoders: the PointNets over map-piece
+and reference-line points are 32 -> 64 -> D wide instead of PLUTO's
+128 -> 256 -> D (they encode 64 x 20 map points per sample and dominated the
+train step's FLOPs), and pool padded points by filling them with a valid one
+instead of masking every activation; the clip + AdamW run on the raveled
+parameters (`optim.flat`: the same update, a shorter compile).
 
 Same architecture as `paper` (DPE + CMD with a scene-aware router), narrower and
 shallower, with fewer tokens: D = 64, 2 encoder + 3 decoder layers, 8 routed
@@ -29,6 +36,8 @@ def get_config() -> _config.ExperimentConfig:
             traj_smoothing=2.0,
             dense_swiglu_hidden=128,
             drop_path=0.1,
+            points_hidden=32,
+            points_fill_padding=True,
         ),
         features=_config.FeatureConfig(
             num_agents=16,
@@ -41,7 +50,7 @@ def get_config() -> _config.ExperimentConfig:
             ref_spacing=3.0,
         ),
         augment=_config.AugmentConfig(perturb_prob=0.5),
-        optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=200),
+        optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=200, flat=True),
         # 200,000 distinct samples (8 windows per episode), written once by 2
         # processes; checkpoints chosen by closed-loop AR on 256 dev scenes.
         train=_config.TrainConfig(

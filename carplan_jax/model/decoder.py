@@ -25,6 +25,8 @@ class RefLineEncoder(nn.Module):
     dim: int
     fourier_bands: int
     route_embedding: bool = False
+    points_hidden: int = 128
+    points_fill_padding: bool = False
 
     @nn.compact
     def __call__(self, pos, vec, valid, on_route):
@@ -32,7 +34,9 @@ class RefLineEncoder(nn.Module):
         start = pos[..., :1, :]
         x = jnp.concatenate([pos - start, vec, c[..., None], s[..., None]], -1)
         x = jnp.where(valid[..., None], x, 0.0)
-        r = layers.PointsEncoder(self.dim, name="points")(x, valid)
+        r = layers.PointsEncoder(
+            self.dim, self.points_hidden, self.points_fill_padding, name="points"
+        )(x, valid)
         head0 = jnp.arctan2(s[..., 0], c[..., 0])
         pose0 = jnp.concatenate([pos[..., 0, :], head0[..., None]], -1)
         r = r + layers.FourierEmbedding(self.dim, self.fourier_bands, name="pos")(pose0)
@@ -239,7 +243,12 @@ class Decoder(nn.Module):
         d, k = cfg.dim, cfg.num_modes
         ref_mask = ref_valid.any(-1)
         r = RefLineEncoder(
-            d, cfg.fourier_bands, cfg.route_embedding, name="ref_encoder"
+            d,
+            cfg.fourier_bands,
+            cfg.route_embedding,
+            cfg.points_hidden,
+            cfg.points_fill_padding,
+            name="ref_encoder",
         )(ref_pos, ref_vec, ref_valid, ref_on_route)  # (R, D)
         m_emb = self.param("m_emb", nn.initializers.normal(0.01), (k, d))
         m_pos = self.param("m_pos", nn.initializers.normal(0.01), (k, d))

@@ -139,7 +139,9 @@ class SceneEncoder(nn.Module):
             -1,
         )
         m_in = jnp.where(f.map_valid[..., None], m_in, 0.0)
-        m_tok = layers.PointsEncoder(d, name="map_points")(m_in, f.map_valid)
+        m_tok = layers.PointsEncoder(
+            d, cfg.points_hidden, cfg.points_fill_padding, name="map_points"
+        )(m_in, f.map_valid)
         m_tok = m_tok + nn.Embed(
             types.NUM_MAP_TYPES, d, embedding_init=layers.embed_init, name="map_type"
         )(f.map_type)

@@ -95,21 +95,34 @@ class _ComposedDense(nn.Module):
 class PointsEncoder(nn.Module):
     """PointNet over a set of points with masked max-pooling (LN for BN).
 
-    Per point: Dense(128) -> LN -> ReLU -> Dense(256); pool; Dense(256) of the
-    concat [per-point ; pooled] -> LN -> ReLU -> Dense(D); pool. Padded points are
-    ignored; an all-padded set gives 0.
+    Per point: Dense(h) -> LN -> ReLU -> Dense(2h); pool; Dense(2h) of the
+    concat [per-point ; pooled] -> LN -> ReLU -> Dense(D); pool (PLUTO: h = 128).
+    Padded points are ignored; an all-padded set gives 0.
+
+    With `fill_padding`, padded points take the first valid point's input
+    instead of being masked at each pool: every per-point layer then maps them
+    to that point's values, so a plain max over all points equals the masked
+    max, and the per-point selects (with their transposes in the gradient) over
+    the widest activations drop out of the program.
     """
 
     dim: int
     hidden: int = 128
+    fill_padding: bool = False
 
     @nn.compact
     def __call__(self, x, mask):  # (..., P, C), (..., P) -> (..., D)
         h1 = self.hidden
+        if self.fill_padding:
+            first = jnp.argmax(mask, axis=-1)[..., None, None]
+            x = jnp.where(mask[..., None], x, jnp.take_along_axis(x, first, axis=-2))
+            pool = lambda v: jnp.max(v, axis=-2)
+        else:
+            pool = lambda v: masked_max(v, mask)
         a = nn.relu(LayerNorm()(Dense(h1)(x)))
         expand = Dense(2 * h1)
         h = expand(a)
-        pooled = masked_max(h, mask)
+        pooled = pool(h)
         # Dense([h ; pooled]) computed as Dense(h) + Dense'(pooled): the same
         # function, but the pooled half runs once per set instead of per point.
         # Dense(h) follows the linear `expand` directly, so it is applied to `a`
@@ -118,8 +131,10 @@ class PointsEncoder(nn.Module):
         w = expand.variables["params"]
         h = _ComposedDense(2 * h1, name="point_proj")(a, w["kernel"], w["bias"])
         h = h + Dense(2 * h1, use_bias=False, name="pool_proj")(pooled)[..., None, :]
-        h = Dense(self.dim)(nn.relu(LayerNorm()(h)))
-        return masked_max(h, mask)
+        out = pool(Dense(self.dim)(nn.relu(LayerNorm()(h))))
+        if self.fill_padding:
+            out = jnp.where(mask.any(-1, keepdims=True), out, 0.0)
+        return out
 
 
 class DropPath(nn.Module):

@@ -94,15 +94,20 @@ def test_empty_scene_no_nan(plan_fn, tiny_params, tiny_cfg):
     np.testing.assert_allclose(P.select(out), out.ref_free)
 
 
+@pytest.mark.parametrize("fill_padding", [False, True])
 @pytest.mark.parametrize("batch", [(), (3,), (2, 3)])
-def test_points_encoder_is_the_concat_pointnet(batch):
+def test_points_encoder_is_the_concat_pointnet(batch, fill_padding):
     """The composed per-point projection is PLUTO's PointNet written out: Dense
     -> LN -> ReLU -> Dense, masked max, Dense of [point ; pooled] -> LN -> ReLU
-    -> Dense, masked max (same params, same values; gradients too)."""
+    -> Dense, masked max (same params, same values; gradients too), also when
+    padded points are filled with the first valid point and pooled plain."""
     ks = jax.random.split(jax.random.key(0), 4)
     x = 3.0 * jax.random.normal(ks[0], (*batch, 6, 7, 5))
     mask = jax.random.bernoulli(ks[1], 0.6, (*batch, 6, 7)).at[..., 0, :].set(False)
-    enc = layers.PointsEncoder(16, hidden=8)
+    # A set whose first point is padded, and one with a single valid point.
+    mask = mask.at[..., 1, :].set(jnp.arange(7) >= 3)
+    mask = mask.at[..., 2, :].set(jnp.arange(7) == 5)
+    enc = layers.PointsEncoder(16, hidden=8, fill_padding=fill_padding)
     params = enc.init(ks[2], x, mask)["params"]
     # Non-zero biases and LN params, so every term is exercised.
     leaves, tree = jax.tree.flatten(params)

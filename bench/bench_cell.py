@@ -1,0 +1,170 @@
+"""Projected wall time of one ablation cell of the shipped recipe on this machine.
+
+A cell (`carplan ablate`) is: the synthetic sample store, `--steps` training
+steps, a closed-loop dev validation every `--dev-every` steps on `--dev-scenes`
+scenes, and two closed-loop evaluations (reactive, non-reactive) of the selected
+policy on `--val-scenes` scenes. Each part is timed here on a small sample of
+its work and scaled:
+
+- store: `data.write_sample_store` of `--store-scenes` episodes with 2 writer
+  processes (start-up included), scaled to `--store-samples` samples;
+- training: the real loop (`bench_train.measure`: compile, then steady steps);
+- dev validation: the training's closed-loop validator on `--time-scenes` dev
+  scenes (after its compile), scaled to `--dev-scenes`;
+- evaluation: `evaluate.evaluate_carplan` on `--time-scenes` dev scenes per
+  agent mode (compile excluded, counted once), scaled to `--val-scenes`.
+
+    python bench/bench_cell.py --config cpu [--ref db214f2]
+
+Prints one JSON object (machine, versions, load average; with `--ref`, the same
+projection for that revision, measured in the same invocation, and the ratio).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+import bench_train  # noqa: E402
+
+
+def _store_seconds_per_sample(cfg, scenes: int, workers: int) -> dict:
+    from carplan_jax import data  # noqa: PLC0415
+
+    with tempfile.TemporaryDirectory(prefix="bench_cell_store_") as d:
+        per_shard = max(1, scenes // workers)
+        t0 = time.perf_counter()
+        store = data.write_sample_store(
+            d,
+            # Half the windows of `workers` shards: about `workers` shards written.
+            per_shard * workers * 4,
+            cfg.features,
+            scenes_per_shard=per_shard,
+            num_workers=workers,
+            progress=False,
+            first_scene=data.HOLDOUT_SIZE + 5_000_000,
+        )
+        seconds = time.perf_counter() - t0
+        # Every written window counts (the store exposes only those asked for).
+        n = sum(
+            json.loads(m.read_text())["count"]
+            for m in pathlib.Path(store.root).glob("shard-*/meta.json")
+        )
+    return {"store_samples_timed": n, "store_s_per_sample": seconds / max(n, 1)}
+
+
+def _eval_seconds_per_scene(cfg, params, scenes: int, agents: str) -> dict:
+    import jax  # noqa: PLC0415
+
+    from carplan_jax import evaluate  # noqa: PLC0415
+    from waymax_lite import cli as wl_cli  # noqa: PLC0415
+
+    states = list(wl_cli.iter_scenarios("synthetic-dev", scenes))
+    policy = jax.device_get(params["policy"])
+    kw = dict(agents=agents, progress=False, total=len(states))
+    t0 = time.perf_counter()
+    evaluate.evaluate_carplan(policy, cfg, states[:1], **{**kw, "total": 1})
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    evaluate.evaluate_carplan(policy, cfg, states, **kw)
+    per_scene = (time.perf_counter() - t0) / len(states)
+    return {f"eval_{agents}_s_per_scene": per_scene, f"eval_{agents}_first_s": first}
+
+
+def measure(args) -> dict:
+    import jax  # noqa: PLC0415
+
+    from carplan_jax import config as _config  # noqa: PLC0415
+    from carplan_jax import task as task_lib  # noqa: PLC0415
+
+    cfg = _config.load_config(args.config, args.overrides)
+    rec = bench_train.measure(
+        args.config, args.loop_steps, 3, args.overrides, args.time_scenes
+    )
+    rec.update(_store_seconds_per_sample(cfg, args.store_scenes, 2))
+    params = task_lib.make_task(cfg).init_params(jax.random.key(0))
+    for agents in ("idm", "log"):
+        rec.update(_eval_seconds_per_scene(cfg, params, args.time_scenes, agents))
+    per_val = rec["closed_loop_validation_s"] / cfg.train.closed_loop_scenes
+    parts = {
+        "store_s": rec["store_s_per_sample"] * args.store_samples,
+        "train_compile_s": rec["loop_wall_s"] - rec["loop_step_s"] * args.loop_steps,
+        "train_steps_s": rec["loop_step_s"] * args.steps,
+        "dev_validations_s": (args.steps // args.dev_every) * per_val * args.dev_scenes,
+        "evaluations_s": sum(
+            rec[f"eval_{a}_s_per_scene"] * args.val_scenes + rec[f"eval_{a}_first_s"]
+            for a in ("idm", "log")
+        ),
+    }
+    parts = {k: round(v, 1) for k, v in parts.items()}
+    return {
+        "config": args.config,
+        "parts_s": parts,
+        "cell_min": round(sum(parts.values()) / 60, 1),
+        "measured": rec,
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--config", default="cpu")
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--steps", type=int, default=8000)
+    p.add_argument("--store-samples", type=int, default=55_000)
+    p.add_argument("--dev-every", type=int, default=1000)
+    p.add_argument("--dev-scenes", type=int, default=256)
+    p.add_argument("--val-scenes", type=int, default=1000)
+    p.add_argument("--time-scenes", type=int, default=16)
+    p.add_argument("--store-scenes", type=int, default=16)
+    p.add_argument("--loop-steps", type=int, default=10)
+    p.add_argument("--ref", default="")
+    p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        print(json.dumps(measure(args)))
+        return 0
+    out = {
+        "machine": bench_train._machine(),
+        "revision": bench_train._revision(bench_train.ROOT),
+    }
+    flags = list(argv if argv is not None else sys.argv[1:])
+    if args.ref:
+        i = flags.index("--ref")
+        flags = flags[:i] + flags[i + 2 :]
+    if not args.ref:
+        sys.path.insert(0, str(bench_train.ROOT))
+        out["this"] = measure(args)
+    else:
+        with bench_train._worktree(args.ref) as ref_root:
+            out["ref"] = args.ref
+            for tag, root in (("ref_cell", ref_root), ("this", bench_train.ROOT)):
+                out[tag] = _child(root, flags)
+                print(tag, json.dumps(out[tag]), file=sys.stderr)
+        out["ratio_cell_time"] = round(
+            out["ref_cell"]["cell_min"] / out["this"]["cell_min"], 2
+        )
+    out["machine"]["load_average_end"] = os.getloadavg()
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+def _child(root: pathlib.Path, flags: list[str]) -> dict:
+    import subprocess  # noqa: PLC0415
+
+    env = dict(os.environ, PYTHONPATH=str(root))
+    cmd = [sys.executable, str(pathlib.Path(__file__).resolve()), "--child", *flags]
+    res = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
+    if res.returncode:
+        raise RuntimeError(f"cell measurement in {root} failed:\n{res.stderr[-4000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
