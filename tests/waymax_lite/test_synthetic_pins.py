@@ -17,12 +17,16 @@ from waymax_lite import synthetic as S
 
 FIRST_SCENES = 3
 
-# sha256 of `scene_digest` over scenes 0, 1, 2 of each split (default config).
+# sha256 of `update_digest` over scenes 0, 1, 2 of each split (default config).
 PINNED = {
     "synthetic-val": "8934bfcf53bfd7c867474f24d304215017464ae16da507e9b7aec3fe2311b7ee",
     "synthetic-dev": "524b3130e576d40e33df4556b94612eebbf4e17193db2fa5487b4d967f72c42d",
-    "synthetic-test": "87a1dfdd3b97731b886474b2445d24c704ee7fb45c734085eaee64c94d132fe6",
-    "synthetic-train": "e82fa77e427ddace0efa5e4abbbdc0e6be74cb0937e6e78274e5ff39c0aac9cc",
+    "synthetic-test": (
+        "87a1dfdd3b97731b886474b2445d24c704ee7fb45c734085eaee64c94d132fe6"
+    ),
+    "synthetic-train": (
+        "e82fa77e427ddace0efa5e4abbbdc0e6be74cb0937e6e78274e5ff39c0aac9cc"
+    ),
 }
 # All windows of one training episode (8 windows, stride 10: the store's setting).
 EPISODE = ("synthetic-train", 5000, 8, 10)
