@@ -332,21 +332,20 @@ def _sat_overlap(ca, cb):
 def overlap_pairs(x, y, yaw, length, width, valid):
     """All overlapping (object, object) pairs over time: `(K, 3)` rows (t, i, j)."""
     n, T = x.shape
-    corners = _corners(x, y, yaw, length[:, None], width[:, None])  # (n, T, 4, 2)
     rad = 0.5 * np.hypot(length, width)
     ii, jj = np.triu_indices(n, 1)
-    out = []
-    for t in range(T):
-        v = valid[:, t]
-        d = np.hypot(x[ii, t] - x[jj, t], y[ii, t] - y[jj, t])
-        m = v[ii] & v[jj] & (d < rad[ii] + rad[jj])
-        if not m.any():
-            continue
-        a, b = ii[m], jj[m]
-        hit = _sat_overlap(corners[a, t], corners[b, t])
-        for p, q in zip(a[hit], b[hit], strict=False):
-            out.append((t, p, q))
-    return np.array(out, int).reshape(-1, 3)
+    # Broad phase over all (time, pair) at once; rows come out time-major with
+    # the pairs in `triu_indices` order, as a per-step loop would list them.
+    d = np.hypot(x[ii].T - x[jj].T, y[ii].T - y[jj].T)  # (T, pairs)
+    m = valid[ii].T & valid[jj].T & (d < rad[ii] + rad[jj])
+    t, k = np.nonzero(m)
+    if len(t) == 0:
+        return np.zeros((0, 3), int)
+    a, b = ii[k], jj[k]
+    ca = _corners(x[a, t], y[a, t], yaw[a, t], length[a], width[a])
+    cb = _corners(x[b, t], y[b, t], yaw[b, t], length[b], width[b])
+    hit = _sat_overlap(ca, cb)
+    return np.stack([t[hit], a[hit], b[hit]], -1).astype(int).reshape(-1, 3)
 
 
 def edge_signed_distance(q, edges):
@@ -575,6 +574,9 @@ def generate_windows(
     last_err = None
     for attempt in range(cfg.max_attempts):
         sim_out = _simulate(split, index, attempt, cfg, extra_steps=extra)
+        # The roadgraph depends on the network only: built once per episode.
+        rg = build_roadgraph(sim_out[1], cfg.max_num_rg_points)
+        edges = _edge_arrays(rg)
         out = []
         for w in range(num_windows):
             if num_windows == 1:
@@ -585,7 +587,16 @@ def generate_windows(
                     np.random.SeedSequence([seed, int(index), attempt, 1000 + w])
                 )
             res = _window(
-                split, index, cfg, sim_out, rng, w * stride, attempt, evaluation
+                split,
+                index,
+                cfg,
+                sim_out,
+                rg,
+                edges,
+                rng,
+                w * stride,
+                attempt,
+                evaluation,
             )
             if isinstance(res, str):
                 last_err = res
@@ -598,14 +609,17 @@ def generate_windows(
     raise GenerationError(f"scenario {index} of {split}: {last_err} in all attempts")
 
 
-def _window(split, index, cfg, sim_out, rng, start, attempt, evaluation):
-    """One accepted window `(flat, info)`, or the reason (str) it is rejected."""
+def _window(split, index, cfg, sim_out, rg, edges, rng, start, attempt, evaluation):
+    """One accepted window `(flat, info)`, or the reason (str) it is rejected.
+
+    `rg` is the episode's roadgraph (`build_roadgraph`), `edges` its road
+    edges (`_edge_arrays`); the window's flat gets its own copy of `rg`.
+    """
     _, net, sim, sdc, layout, movement, lc, sdc_lanes = sim_out
     x, y, yaw, vx, vy, valid, size = _log_arrays(sim, sdc, cfg, start)
     if not valid[sdc].all():
         return "sdc left the map"
-    rg = build_roadgraph(net, cfg.max_num_rg_points)
-    edges = _edge_arrays(rg)
+    rg = {k: v.copy() for k, v in rg.items()}
     off, _ = _offroad_steps(x, y, yaw, size, valid, edges, sdc)
     if off.any():
         return "sdc offroad"

@@ -14,6 +14,7 @@ when every approaching vehicle can still stop comfortably.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -193,9 +194,10 @@ def sample_params(rng, kind, sdc=False):
 
 
 def idm(v, v0, gap, dv, p: Params, s0=None):
+    """IDM acceleration (scalars; the powers are libm `pow`, as for numpy scalars)."""
     s0 = p.s0 if s0 is None else s0
-    s_star = s0 + np.maximum(0.0, v * p.T + v * dv / (2 * np.sqrt(p.a * p.b)))
-    return p.a * (1 - (v / max(v0, 0.1)) ** 4 - (s_star / np.maximum(gap, 0.1)) ** 2)
+    s_star = s0 + max(0.0, v * p.T + v * dv / (2 * math.sqrt(p.a * p.b)))
+    return p.a * (1 - (v / max(v0, 0.1)) ** 4 - (s_star / max(gap, 0.1)) ** 2)
 
 
 def light_state(signal, group, t):
@@ -211,6 +213,50 @@ def light_state(signal, group, t):
     if tg < signal["green"] + signal["yellow"]:
         return 5
     return 4
+
+
+# v^2 gained by braking comfortably (1.3 m/s^2) over the look-ahead distance.
+_ANTICIPATION = 2 * 1.3 * (np.arange(WIN) * STRIDE * DS)
+
+
+class Windows:
+    """Look-ahead samples of the movers: every `STRIDE`-th route sample, `WIN` of them.
+
+    Attributes (M movers, W = `WIN`):
+      idx: `(M, W)` route sample indices (clamped to the route's last sample).
+      valid: `(M, W)` whether the sample lies on the route.
+      lane_now: `(M,)` lane id at each mover's current sample.
+      vlim_sq: `(M, W)` squared desired speed (speed limit x v0 factor).
+    Positions, headings and lanes are gathered on demand (`xy`, `at`).
+    """
+
+    def __init__(self, sim: Sim, mv: np.ndarray, k0: np.ndarray):
+        self.sim, self.mv = sim, mv
+        ln = sim.R_len[mv]
+        self.lane_now = sim.R_lane[mv, np.minimum(k0, ln - 1)]
+        idx = k0[:, None] + STRIDE * np.arange(WIN)[None]
+        self.valid = idx < ln[:, None]
+        self.idx = np.minimum(idx, ln[:, None] - 1)
+        self.rows = mv[:, None]
+        self.vlim_sq = sim.R_vlim_sq[self.rows, self.idx]
+        self._xy = None
+
+    @property
+    def xy(self) -> np.ndarray:
+        """`(M, W, 2)` positions of all samples."""
+        if self._xy is None:
+            self._xy = self.sim.R_xy[self.rows, self.idx]
+        return self._xy
+
+    def coarse_xy(self, every: int) -> np.ndarray:
+        """`(M, ceil(W / every), 2)` positions of every `every`-th sample."""
+        if self._xy is not None:
+            return self._xy[:, ::every]
+        return self.sim.R_xy[self.rows, self.idx[:, ::every]]
+
+    def samples(self, r: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Route sample indices of window samples `w` (any shape) of movers `r`."""
+        return self.idx[r, w]
 
 
 class Sim:
@@ -231,11 +277,12 @@ class Sim:
         self.acc = []
         self.history = []
         self.is_sdc = -1
+        self._ped_pose_cache = {}  # ped -> ((s, v), pose): waiting peds keep poses
         cap = 64
         self.R_xy = np.zeros((cap, MAX_ROUTE, 2))
         self.R_h = np.zeros((cap, MAX_ROUTE))
         self.R_lane = np.full((cap, MAX_ROUTE), -1)
-        self.R_vlim = np.zeros((cap, MAX_ROUTE))
+        self.R_vlim_sq = np.zeros((cap, MAX_ROUTE))
         self.R_len = np.zeros(cap, int)
 
     def _set_route(self, i, r):
@@ -244,14 +291,16 @@ class Sim:
             self.R_xy = np.concatenate([self.R_xy, np.zeros((grow, MAX_ROUTE, 2))])
             self.R_h = np.concatenate([self.R_h, np.zeros((grow, MAX_ROUTE))])
             self.R_lane = np.concatenate([self.R_lane, np.full((grow, MAX_ROUTE), -1)])
-            self.R_vlim = np.concatenate([self.R_vlim, np.zeros((grow, MAX_ROUTE))])
+            self.R_vlim_sq = np.concatenate(
+                [self.R_vlim_sq, np.zeros((grow, MAX_ROUTE))]
+            )
             self.R_len = np.concatenate([self.R_len, np.zeros(grow, int)])
         m = len(r.xy)
         self.R_xy[i, :m] = r.xy
         self.R_h[i, :m] = r.heading
         self.R_lane[i, :m] = r.lane_at
         self.R_lane[i, m:] = -1
-        self.R_vlim[i, :m] = r.vlim
+        self.R_vlim_sq[i, :m] = (r.vlim * self.params[i].v0_factor) ** 2
         self.R_len[i] = m
         self.route[i] = r
 
@@ -345,8 +394,19 @@ class Sim:
         vx = v * c - dd * sn
         vy = v * sn + dd * c
         yaw = h + np.where(v > 0.5, np.arctan2(dd, np.maximum(v, 1e-9)), 0.0)
-        for n, i in enumerate(idx):
-            self.pose[i] = (px[n], py[n], yaw[n], vx[n], vy[n])
+        for i, pose in zip(
+            idx,
+            zip(
+                px.tolist(),
+                py.tolist(),
+                yaw.tolist(),
+                vx.tolist(),
+                vy.tolist(),
+                strict=True,
+            ),
+            strict=True,
+        ):
+            self.pose[i] = pose
 
     def _ped_pose(self, i, v):
         path, h, cum, _, _ = self.ped_path[i]
@@ -366,22 +426,9 @@ class Sim:
         size = np.array(self.size)
         return n, act, pose, size
 
-    def _windows(self, movers):
-        """Look-ahead samples of movers: xy (M, W, 2), heading, lane, vlim, valid."""
-        mv = np.asarray(movers, int)
-        k0 = (np.array([self.s[i] for i in movers]) / DS).astype(int)
-        idx = k0[:, None] + STRIDE * np.arange(WIN)[None]
-        ln = self.R_len[mv][:, None]
-        valid = idx < ln
-        idx = np.minimum(idx, ln - 1)
-        rows = mv[:, None]
-        return (
-            self.R_xy[rows, idx],
-            self.R_h[rows, idx],
-            self.R_lane[rows, idx],
-            self.R_vlim[rows, idx],
-            valid,
-        )
+    def _windows(self, mv, k0):
+        """The look-ahead windows of movers `mv (M,)` at route samples `k0 (M,)`."""
+        return Windows(self, mv, k0)
 
     def lane_of(self, i):
         r = self.route[i]
@@ -390,116 +437,152 @@ class Sim:
 
     def step(self):
         n, act, pose, size = self._arrays()
-        movers = [i for i in range(n) if act[i] and self.kind[i] == MOVER]
-        mv = np.array(movers, int)
+        kinds = np.array(self.kind)
+        mv = np.nonzero(act & (kinds == MOVER))[0]
+        movers = mv.tolist()
         obst = np.nonzero(act)[0]
-        self._lane_now = np.array(
-            [
-                self.lane_of(j) if (self.kind[j] == MOVER and act[j]) else -2
-                for j in range(n)
-            ]
-        )
-        W = self._windows(movers) if movers else None
+        W = None
+        lane_now = np.full(n, -2)
+        if movers:
+            s_mv = np.array([self.s[i] for i in movers])
+            W = self._windows(mv, (s_mv / DS).astype(int))
+            lane_now[mv] = W.lane_now
+        self._lane_now = lane_now
         gap_lead = np.full(n, np.inf)
         v_lead = np.zeros(n)
         if movers and len(obst) > 1:
+            self._kind_arr = kinds
+            self._margin_arr = np.array(
+                [p.margin if p is not None else 0.0 for p in self.params]
+            )
             gap_lead, v_lead = self._leaders(mv, obst, pose, size, W, gap_lead, v_lead)
         self._pedestrians(W, mv, pose, size)
         acc = np.zeros(n)
         if movers:
-            fac = np.array([self.params[i].v0_factor for i in movers])
-            dist = np.arange(WIN) * STRIDE * DS
-            vmax = np.sqrt((W[3] * fac[:, None]) ** 2 + 2 * 1.3 * dist[None])
-            self._v0 = np.maximum(np.min(np.where(W[4], vmax, np.inf), axis=1), 0.5)
+            vmax = np.sqrt(W.vlim_sq + _ANTICIPATION[None])
+            v0 = np.maximum(np.min(np.where(W.valid, vmax, np.inf), axis=1), 0.5)
+            self._v0 = v0.tolist()
+        gap_l, v_l = gap_lead.tolist(), v_lead.tolist()
         for r_i, i in enumerate(movers):
-            acc[i] = self._accel(i, r_i, W, gap_lead[i], v_lead[i])
+            acc[i] = self._accel(i, r_i, W, gap_l[i], v_l[i])
+        acc_l = acc.tolist()
         for i in movers:
-            self.acc[i] = acc[i]
+            self.acc[i] = acc_l[i]
         step_no = int(round(self.t / DT))
         for i in movers:
             if (step_no + i) % 10 == 0:
                 self._mobil(i, acc, gap_lead, v_lead)
         for i in movers:
-            self._integrate(i, acc[i])
+            self._integrate(i, acc_l[i])
         self._poses([i for i in movers if self.active[i]])
         self.t += DT
 
     def _leaders(self, mv, obst, pose, size, W, gap_lead, v_lead):
-        wxy, wh, wlane, _, wvalid = W
+        """Gap to (and speed of) the nearest blocking object ahead of each mover.
+
+        `mv (M,)` movers, `obst (O,)` active objects, `pose (n, 5)`, `size
+        (n, 3)`, `W` the movers' look-ahead windows (`_windows`). Writes
+        `gap_lead (n,)` / `v_lead (n,)` at the movers that have a leader.
+
+        The broad phases run on the dense (mover, object) grid; pairs are then
+        listed mover-major in object order, the order ties are broken in.
+        """
+        R_xy, wvalid = self.R_xy, W.valid
         cx, cy = pose[:, 0], pose[:, 1]
-        pi = np.repeat(np.arange(len(mv)), len(obst))
-        pj = np.tile(obst, len(mv))
-        i_g = mv[pi]
-        keep = i_g != pj
-        dist = np.hypot(cx[pj] - cx[i_g], cy[pj] - cy[i_g])
-        keep &= dist < STRIDE * DS * WIN + 12.0
-        pi, pj, i_g = pi[keep], pj[keep], i_g[keep]
-        if len(pi) == 0:
+        dist = np.hypot(
+            cx[obst][None] - cx[mv][:, None], cy[obst][None] - cy[mv][:, None]
+        )
+        keep = (mv[:, None] != obst[None]) & (dist < STRIDE * DS * WIN + 12.0)
+        if not keep.any():
             return gap_lead, v_lead
-        kinds = np.array(self.kind)
-        ped = kinds[pj] == PED
-        cj = pose[pj, :2]
-        cjp = cj + 2.0 * pose[pj, 3:5] * ped[:, None]  # peds predicted 2 s ahead
+        ped_o = self._kind_arr[obst] == PED
+        cj_o = pose[obst, :2]
         # Coarse filter: is the object near the coarse look-ahead polyline at all?
         coarse = slice(0, WIN, 6)
-        reach = 0.5 * np.hypot(size[pj, 0], size[pj, 1]) + size[i_g, 1] / 2 + 6.5
-        near = np.zeros(len(pi), bool)
-        kc = []
-        cw_xy, cw_valid = wxy[:, coarse], wvalid[:, coarse]
-        for c in (cj, cjp):
-            rel = c[:, None, :] - cw_xy[pi]
-            d2c = np.where(cw_valid[pi], np.einsum("pwk,pwk->pw", rel, rel), np.inf)
-            kk = np.argmin(d2c, 1)
-            near |= np.sqrt(d2c[np.arange(len(pi)), kk]) < reach
-            kc.append(kk)
-        sel = near
-        pi, pj, i_g, ped, cj, cjp = (
-            pi[sel],
-            pj[sel],
-            i_g[sel],
-            ped[sel],
-            cj[sel],
-            cjp[sel],
+        reach = (
+            0.5 * np.hypot(size[obst, 0], size[obst, 1])[None]
+            + (size[mv, 1] / 2)[:, None]
+            + 6.5
         )
-        kc = [kk[sel] for kk in kc]
+        cw_xy = W.coarse_xy(6)
+        cw_x, cw_y = cw_xy[..., 0], cw_xy[..., 1]
+        cw_valid = wvalid[:, coarse]
+
+        def nearest_coarse(c):  # c (K, 2) -> argmin (M, K), distance (M, K)
+            rx = c[None, :, None, 0] - cw_x[:, None]
+            ry = c[None, :, None, 1] - cw_y[:, None]
+            d2c = np.where(cw_valid[:, None], rx * rx + ry * ry, np.inf)
+            return np.argmin(d2c, 2), np.sqrt(np.min(d2c, 2))
+
+        kk0, dmin0 = nearest_coarse(cj_o)
+        near = dmin0 < reach
+        kk1 = kk0
+        peds = np.nonzero(ped_o)[0]
+        cjp_o = cj_o
+        if len(peds):  # pedestrians are also checked 2 s ahead
+            cjp_o = cj_o.copy()
+            cjp_o[peds] = cj_o[peds] + 2.0 * pose[obst[peds], 3:5]
+            kkp, dminp = nearest_coarse(cjp_o[peds])
+            near[:, peds] |= dminp < reach[:, peds]
+            kk1 = kk0.copy()
+            kk1[:, peds] = kkp
+        pi, po = np.nonzero(keep & near)
         if len(pi) == 0:
             return gap_lead, v_lead
+        pj = obst[po]
+        i_g = mv[pi]
+        ped = ped_o[po]
         local = np.arange(-6, 7)
-        best_gap = np.full(len(pi), np.inf)
-        best_v = np.zeros(len(pi))
         lane_j = self._lane_now
         walking = ped & (np.hypot(pose[pj, 3], pose[pj, 4]) > 0.2)
-        margin = np.array([self.params[i].margin for i in i_g]) + 0.9 * walking
+        margin = self._margin_arr[i_g] + 0.9 * walking
         dpsi_base = pose[pj, 2]
         hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
+        hl_i, hw_i = size[i_g, 0] / 2, size[i_g, 1] / 2
         vj_xy = pose[pj, 3:5]
-        for c, kk in list(zip((cj, cjp), kc, strict=False))[: (2 if ped.any() else 1)]:
-            widx = np.clip(kk[:, None] * 6 + local[None], 0, WIN - 1)  # (P, 13)
-            rel = c[:, None, :] - wxy[pi[:, None], widx]
-            d2 = np.einsum("pwk,pwk->pw", rel, rel)
-            d2 = np.where(wvalid[pi[:, None], widx], d2, np.inf)
-            kl = np.argmin(d2, axis=1)
-            ar = np.arange(len(pi))
-            k = widx[ar, kl]
-            rk = rel[ar, kl]
-            hk = wh[pi, k]
-            ct, st = np.cos(hk), np.sin(hk)
-            lon = rk[:, 0] * ct + rk[:, 1] * st
-            lat = rk[:, 1] * ct - rk[:, 0] * st
-            dpsi = dpsi_base - hk
-            ext_lat = np.abs(hl_j * np.sin(dpsi)) + np.abs(hw_j * np.cos(dpsi))
-            ext_lon = np.abs(hl_j * np.cos(dpsi)) + np.abs(hw_j * np.sin(dpsi))
-            blocking = np.abs(lat) < size[i_g, 1] / 2 + ext_lat + margin
-            blocking |= (wlane[pi, k] == lane_j[pj]) & (np.abs(lat) < 4.5)
-            s_ahead = k * STRIDE * DS + lon
-            ahead = (s_ahead > -0.2) & ~((k == WIN - 1) & (lon > 1.0))
-            gap = s_ahead - size[i_g, 0] / 2 - ext_lon
-            ok = blocking & ahead & (s_ahead + ext_lon > size[i_g, 0] / 2 - 0.5)
-            g = np.where(ok, gap, np.inf)
-            vj = vj_xy[:, 0] * ct + vj_xy[:, 1] * st
-            better = g < best_gap
-            best_gap = np.where(better, g, best_gap)
-            best_v = np.where(better, np.maximum(vj, 0.0) * (~ped), best_v)
+        # One row per pair, then the pedestrian pairs again at their predicted
+        # positions (a second candidate, taken where its gap is smaller).
+        on_ped = np.nonzero(ped)[0]
+        q = np.concatenate([np.arange(len(pi)), on_ped])
+        c = np.concatenate([cj_o[po], cjp_o[po[on_ped]]])
+        kk = np.concatenate([kk0[pi, po], kk1[pi[on_ped], po[on_ped]]])
+        pq = pi[q]
+        widx = np.minimum(np.maximum(kk[:, None] * 6 + local[None], 0), WIN - 1)
+        rows = mv[pq]
+        rel = c[:, None, :] - R_xy[rows[:, None], W.samples(pq[:, None], widx)]
+        d2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]
+        d2 = np.where(wvalid[pq[:, None], widx], d2, np.inf)
+        kl = np.argmin(d2, axis=1)
+        ar = np.arange(len(q))
+        k = widx[ar, kl]
+        rk = rel[ar, kl]
+        k_route = W.samples(pq, k)
+        hk = self.R_h[rows, k_route]
+        ct, st = np.cos(hk), np.sin(hk)
+        lon = rk[:, 0] * ct + rk[:, 1] * st
+        lat = rk[:, 1] * ct - rk[:, 0] * st
+        dpsi = dpsi_base[q] - hk
+        sin_d, cos_d = np.sin(dpsi), np.cos(dpsi)
+        ext_lat = np.abs(hl_j[q] * sin_d) + np.abs(hw_j[q] * cos_d)
+        ext_lon = np.abs(hl_j[q] * cos_d) + np.abs(hw_j[q] * sin_d)
+        blocking = np.abs(lat) < hw_i[q] + ext_lat + margin[q]
+        lane_k = self.R_lane[rows, k_route]
+        blocking |= (lane_k == lane_j[pj[q]]) & (np.abs(lat) < 4.5)
+        s_ahead = k * STRIDE * DS + lon
+        ahead = (s_ahead > -0.2) & ~((k == WIN - 1) & (lon > 1.0))
+        gap = s_ahead - hl_i[q] - ext_lon
+        ok = blocking & ahead & (s_ahead + ext_lon > hl_i[q] - 0.5)
+        g = np.where(ok, gap, np.inf)
+        vj = vj_xy[q, 0] * ct + vj_xy[q, 1] * st
+        v_ok = np.maximum(vj, 0.0) * (~ped[q])
+        n_p = len(pi)
+        best_gap = g[:n_p]
+        best_v = np.where(best_gap < np.inf, v_ok[:n_p], 0.0)
+        if len(on_ped):
+            g2, old = g[n_p:], best_gap[on_ped]
+            better = g2 < old
+            best_gap[on_ped] = np.where(better, g2, old)
+            best_v[on_ped] = np.where(better, v_ok[n_p:], best_v[on_ped])
         order = np.lexsort((best_gap, i_g))
         i_s, g_s, v_s = i_g[order], best_gap[order], best_v[order]
         first = np.ones(len(i_s), bool)
@@ -547,10 +630,10 @@ class Sim:
         v = self.v[i]
         r = self.route[i]
         # desired speed with anticipation of curves / lower limits ahead
-        v0 = float(self._v0[r_i])
+        v0 = self._v0[r_i]
         a_free = p.a * (1 - (v / v0) ** 4)
         a = max(a_free, -3.0)
-        if np.isfinite(gap):
+        if math.isfinite(gap):
             a = min(a, idm(v, v0, gap, v - vlead, p))
         # virtual stops
         blocked_at = None
@@ -604,7 +687,7 @@ class Sim:
                 a = min(a, idm(v, v0, d - 0.5, v, p, s0=0.5))
                 if blocked_at is None:
                     blocked_at = s_e
-        return float(np.clip(a, -4.5 if i == self.is_sdc else -7.5, p.a))
+        return float(min(max(a, -4.5 if i == self.is_sdc else -7.5), p.a))
 
     def _integrate(self, i, a):
         v = self.v[i]
@@ -755,14 +838,19 @@ class Sim:
             ):
                 v = speed
             self.s[i] = min(s + v * DT, cum[-1])
-            self.pose[i] = self._ped_pose(i, v)
+            key = (self.s[i], v)
+            cached = self._ped_pose_cache.get(i)
+            if cached is None or cached[0] != key:
+                cached = (key, self._ped_pose(i, v))
+                self._ped_pose_cache[i] = cached
+            self.pose[i] = cached[1]
 
     def _ped_safe(self, path, W, mv, pose, size):
         if path.zone is None or W is None or len(mv) == 0:
             return True
         c, ax, hl, hw = path.zone
-        wxy, _, _, _, wvalid = W
-        rel = wxy - c
+        wvalid = W.valid
+        rel = W.xy - c
         u = rel @ ax
         w = rel @ np.array([-ax[1], ax[0]])
         hw_i = size[mv, 1][:, None] / 2
