@@ -18,6 +18,7 @@ from waymax_lite.synthetic.scenario import (
     generate_flat,
     generate_scenario,
     generate_windows,
+    generate_windows_batch,
     stack_flat,
     state_from_flat,
 )
@@ -36,6 +37,7 @@ __all__ = [
     "generate_flat",
     "generate_scenario",
     "generate_windows",
+    "generate_windows_batch",
     "get_split",
     "iterate_batches",
     "scenario_id",

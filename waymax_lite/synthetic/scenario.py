@@ -473,26 +473,43 @@ def _choose_layout(rng, cfg):
 
 
 def _simulate(split, index, attempt, cfg, extra_steps=0):
-    # The layout is drawn from the attempt-0 stream so re-draws keep the layout mix.
-    layout = _choose_layout(splits.scenario_rng(split, index, 0), cfg)
-    rng = splits.scenario_rng(split, index, attempt)
-    if attempt == 0:
-        _choose_layout(rng, cfg)
-    net = roads.build_network(layout, rng)
-    t0 = -cfg.warmup_steps * traffic.DT
-    sim = traffic.Sim(net, rng, t0)
-    sdc, movement, lc = _populate(net, rng, sim, cfg)
-    rate = float(rng.uniform(0.05, 0.3))
-    sdc_lanes = []
+    return _simulate_many(split, [(index, attempt)], cfg, extra_steps)[0]
+
+
+def _simulate_many(split, jobs, cfg, extra_steps=0):
+    """The traffic of episodes `jobs = [(index, attempt), ...]`, stepped together.
+
+    Each episode is exactly what it would be alone (its own generator,
+    network and agents); batching only shares the array work of a step.
+    Returns one `(rng, net, sim, sdc, layout, movement, lc, sdc_lanes)` per job.
+    """
+    table = traffic.RouteTable(64 * len(jobs))
+    eps = []
+    for index, attempt in jobs:
+        # The layout is drawn from the attempt-0 stream so re-draws keep the
+        # layout mix.
+        layout = _choose_layout(splits.scenario_rng(split, index, 0), cfg)
+        rng = splits.scenario_rng(split, index, attempt)
+        if attempt == 0:
+            _choose_layout(rng, cfg)
+        net = roads.build_network(layout, rng)
+        t0 = -cfg.warmup_steps * traffic.DT
+        sim = traffic.Sim(net, rng, t0, table)
+        sdc, movement, lc = _populate(net, rng, sim, cfg)
+        rate = float(rng.uniform(0.05, 0.3))
+        eps.append((rng, net, sim, sdc, layout, movement, lc, [], rate))
+    sims = [ep[2] for ep in eps]
     total = cfg.warmup_steps + NUM_T + extra_steps
     for k in range(total):
-        if k >= cfg.warmup_steps:
-            sim.record()
-            sdc_lanes.append(sim.lane_of(sdc) if sim.active[sdc] else -1)
+        for rng, net, sim, sdc, *_, sdc_lanes, rate in eps:
+            if k >= cfg.warmup_steps:
+                sim.record()
+                sdc_lanes.append(sim.lane_of(sdc) if sim.active[sdc] else -1)
+            if k < total - 1:
+                _spawn_sources(net, rng, sim, rate)
         if k < total - 1:
-            _spawn_sources(net, rng, sim, rate)
-            sim.step()
-    return rng, net, sim, sdc, layout, movement, lc, sdc_lanes
+            traffic.step_all(sims)
+    return [ep[:-1] for ep in eps]
 
 
 def _log_arrays(sim, sdc, cfg, start=0):
@@ -564,7 +581,6 @@ def generate_windows(
     Raises:
       GenerationError: when no attempt yields an accepted window.
     """
-    from waymax_lite import evaluation
 
     if num_windows < 1 or stride < 1:
         raise ValueError(
@@ -574,39 +590,94 @@ def generate_windows(
     last_err = None
     for attempt in range(cfg.max_attempts):
         sim_out = _simulate(split, index, attempt, cfg, extra_steps=extra)
-        # The roadgraph depends on the network only: built once per episode.
-        rg = build_roadgraph(sim_out[1], cfg.max_num_rg_points)
-        edges = _edge_arrays(rg)
-        out = []
-        for w in range(num_windows):
-            if num_windows == 1:
-                rng = sim_out[0]
-            else:  # each window its own stream: independent of the others
-                seed = splits.get_split(split).seed
-                rng = np.random.default_rng(
-                    np.random.SeedSequence([seed, int(index), attempt, 1000 + w])
-                )
-            res = _window(
+        out, last_err = _episode_windows(
+            split, index, cfg, sim_out, attempt, num_windows, stride, last_err
+        )
+        if out:
+            return out
+    raise GenerationError(f"scenario {index} of {split}: {last_err} in all attempts")
+
+
+def generate_windows_batch(
+    split: str,
+    indices,
+    cfg: SyntheticConfig = SyntheticConfig(),
+    num_windows: int = 1,
+    stride: int = 30,
+) -> list:
+    """`generate_windows` for several episodes, simulated together (faster).
+
+    The episodes' traffic is stepped in lockstep so that the array work of a
+    step is shared; every episode (and each re-draw) is bit-identical to
+    `generate_windows(split, index, cfg, num_windows, stride)`.
+
+    Returns:
+      One list per index, in order: its `(flat, ScenarioInfo)` windows, or
+      `[]` where `generate_windows` raises `GenerationError`.
+    """
+    if num_windows < 1 or stride < 1:
+        raise ValueError(
+            f"need num_windows >= 1 and stride >= 1, got {num_windows}, {stride}"
+        )
+    indices = [int(i) for i in indices]
+    extra = (num_windows - 1) * stride
+    results = {i: [] for i in indices}
+    last_err = dict.fromkeys(indices)
+    pending = list(dict.fromkeys(indices))
+    for attempt in range(cfg.max_attempts):
+        if not pending:
+            break
+        sim_outs = _simulate_many(
+            split, [(i, attempt) for i in pending], cfg, extra_steps=extra
+        )
+        retry = []
+        for index, sim_out in zip(pending, sim_outs, strict=True):
+            out, last_err[index] = _episode_windows(
                 split,
                 index,
                 cfg,
                 sim_out,
-                rg,
-                edges,
-                rng,
-                w * stride,
                 attempt,
-                evaluation,
+                num_windows,
+                stride,
+                last_err[index],
             )
-            if isinstance(res, str):
-                last_err = res
-                _FAILS[res] += 1
-                continue
-            res[1].window = w
-            out.append(res)
-        if out:
-            return out
-    raise GenerationError(f"scenario {index} of {split}: {last_err} in all attempts")
+            if out:
+                results[index] = out
+            else:
+                retry.append(index)
+        pending = retry
+    return [results[i] for i in indices]
+
+
+def _episode_windows(
+    split, index, cfg, sim_out, attempt, num_windows, stride, last_err
+):
+    """The accepted windows of one simulated episode, and the last rejection."""
+    from waymax_lite import evaluation
+
+    # The roadgraph depends on the network only: built once per episode.
+    rg = build_roadgraph(sim_out[1], cfg.max_num_rg_points)
+    edges = _edge_arrays(rg)
+    out = []
+    for w in range(num_windows):
+        if num_windows == 1:
+            rng = sim_out[0]
+        else:  # each window its own stream: independent of the others
+            seed = splits.get_split(split).seed
+            rng = np.random.default_rng(
+                np.random.SeedSequence([seed, int(index), attempt, 1000 + w])
+            )
+        res = _window(
+            split, index, cfg, sim_out, rg, edges, rng, w * stride, attempt, evaluation
+        )
+        if isinstance(res, str):
+            last_err = res
+            _FAILS[res] += 1
+            continue
+        res[1].window = w
+        out.append(res)
+    return out, last_err
 
 
 def _window(split, index, cfg, sim_out, rg, edges, rng, start, attempt, evaluation):

@@ -219,50 +219,108 @@ def light_state(signal, group, t):
 _ANTICIPATION = 2 * 1.3 * (np.arange(WIN) * STRIDE * DS)
 
 
+class RouteTable:
+    """Route samples of the movers of one or more simulations, one row each.
+
+    Arrays (R rows, `MAX_ROUTE` samples): `xy (R, S, 2)`, heading `h (R, S)`,
+    lane id `lane (R, S)` (-1 past the end), squared desired speed `vlim_sq
+    (R, S)` and the number of samples `len (R,)`. Simulations stepped together
+    (`step_all`) share one table so that their look-ahead gathers are one.
+    """
+
+    def __init__(self, capacity: int = 64):
+        self.xy = np.zeros((capacity, MAX_ROUTE, 2))
+        self.h = np.zeros((capacity, MAX_ROUTE))
+        self.lane = np.full((capacity, MAX_ROUTE), -1)
+        self.vlim_sq = np.zeros((capacity, MAX_ROUTE))
+        self.len = np.zeros(capacity, int)
+        self.used = 0
+
+    def new_row(self) -> int:
+        if self.used == len(self.len):
+            grow = len(self.len)
+            self.xy = np.concatenate([self.xy, np.zeros((grow, MAX_ROUTE, 2))])
+            self.h = np.concatenate([self.h, np.zeros((grow, MAX_ROUTE))])
+            self.lane = np.concatenate([self.lane, np.full((grow, MAX_ROUTE), -1)])
+            self.vlim_sq = np.concatenate([self.vlim_sq, np.zeros((grow, MAX_ROUTE))])
+            self.len = np.concatenate([self.len, np.zeros(grow, int)])
+        self.used += 1
+        return self.used - 1
+
+    def store(self, row: int, r: Route, v0_factor: float) -> None:
+        m = len(r.xy)
+        self.xy[row, :m] = r.xy
+        self.h[row, :m] = r.heading
+        self.lane[row, :m] = r.lane_at
+        self.lane[row, m:] = -1
+        self.vlim_sq[row, :m] = (r.vlim * v0_factor) ** 2
+        self.len[row] = m
+
+
 class Windows:
-    """Look-ahead samples of the movers: every `STRIDE`-th route sample, `WIN` of them.
+    """Look-ahead samples of movers: every `STRIDE`-th route sample, `WIN` of them.
 
     Attributes (M movers, W = `WIN`):
+      rows: `(M,)` the movers' `RouteTable` rows.
       idx: `(M, W)` route sample indices (clamped to the route's last sample).
       valid: `(M, W)` whether the sample lies on the route.
       lane_now: `(M,)` lane id at each mover's current sample.
       vlim_sq: `(M, W)` squared desired speed (speed limit x v0 factor).
-    Positions, headings and lanes are gathered on demand (`xy`, `at`).
+    Positions are gathered on demand (`xy`, `coarse_xy`).
     """
 
-    def __init__(self, sim: Sim, mv: np.ndarray, k0: np.ndarray):
-        self.sim, self.mv = sim, mv
-        ln = sim.R_len[mv]
-        self.lane_now = sim.R_lane[mv, np.minimum(k0, ln - 1)]
+    def __init__(self, table: RouteTable, rows: np.ndarray, k0: np.ndarray):
+        self.table, self.rows = table, rows
+        ln = table.len[rows]
+        self.lane_now = table.lane[rows, np.minimum(k0, ln - 1)]
         idx = k0[:, None] + STRIDE * np.arange(WIN)[None]
         self.valid = idx < ln[:, None]
         self.idx = np.minimum(idx, ln[:, None] - 1)
-        self.rows = mv[:, None]
-        self.vlim_sq = sim.R_vlim_sq[self.rows, self.idx]
+        self.vlim_sq = table.vlim_sq[rows[:, None], self.idx]
         self._xy = None
 
     @property
     def xy(self) -> np.ndarray:
         """`(M, W, 2)` positions of all samples."""
         if self._xy is None:
-            self._xy = self.sim.R_xy[self.rows, self.idx]
+            self._xy = self.table.xy[self.rows[:, None], self.idx]
         return self._xy
 
     def coarse_xy(self, every: int) -> np.ndarray:
         """`(M, ceil(W / every), 2)` positions of every `every`-th sample."""
         if self._xy is not None:
             return self._xy[:, ::every]
-        return self.sim.R_xy[self.rows, self.idx[:, ::every]]
+        return self.table.xy[self.rows[:, None], self.idx[:, ::every]]
 
     def samples(self, r: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Route sample indices of window samples `w` (any shape) of movers `r`."""
         return self.idx[r, w]
 
+    def part(self, lo: int, hi: int) -> _WindowsPart:
+        """The windows of movers `lo:hi` (one simulation of a batch)."""
+        return _WindowsPart(self, lo, hi)
+
+
+class _WindowsPart:
+    def __init__(self, whole: Windows, lo: int, hi: int):
+        self.whole, self.lo, self.hi = whole, lo, hi
+        self.valid = whole.valid[lo:hi]
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.whole.xy[self.lo : self.hi]
+
 
 class Sim:
     """The traffic simulation of one scenario."""
 
-    def __init__(self, net: roads.RoadNetwork, rng: np.random.Generator, t0: float):
+    def __init__(
+        self,
+        net: roads.RoadNetwork,
+        rng: np.random.Generator,
+        t0: float,
+        table: RouteTable | None = None,
+    ):
         self.net, self.rng, self.t = net, rng, t0
         self.lane_prio = {ln.id: ln.priority for ln in net.lanes}
         # Agent table (python lists; arrays rebuilt per step).
@@ -278,30 +336,14 @@ class Sim:
         self.history = []
         self.is_sdc = -1
         self._ped_pose_cache = {}  # ped -> ((s, v), pose): waiting peds keep poses
-        cap = 64
-        self.R_xy = np.zeros((cap, MAX_ROUTE, 2))
-        self.R_h = np.zeros((cap, MAX_ROUTE))
-        self.R_lane = np.full((cap, MAX_ROUTE), -1)
-        self.R_vlim_sq = np.zeros((cap, MAX_ROUTE))
-        self.R_len = np.zeros(cap, int)
+        self.table = RouteTable() if table is None else table
+        self.row = []  # agent -> RouteTable row (-1: no route)
+        self.margin = []  # agent -> lateral safety margin (0 without params)
 
     def _set_route(self, i, r):
-        if i >= len(self.R_len):
-            grow = len(self.R_len)
-            self.R_xy = np.concatenate([self.R_xy, np.zeros((grow, MAX_ROUTE, 2))])
-            self.R_h = np.concatenate([self.R_h, np.zeros((grow, MAX_ROUTE))])
-            self.R_lane = np.concatenate([self.R_lane, np.full((grow, MAX_ROUTE), -1)])
-            self.R_vlim_sq = np.concatenate(
-                [self.R_vlim_sq, np.zeros((grow, MAX_ROUTE))]
-            )
-            self.R_len = np.concatenate([self.R_len, np.zeros(grow, int)])
-        m = len(r.xy)
-        self.R_xy[i, :m] = r.xy
-        self.R_h[i, :m] = r.heading
-        self.R_lane[i, :m] = r.lane_at
-        self.R_lane[i, m:] = -1
-        self.R_vlim_sq[i, :m] = (r.vlim * self.params[i].v0_factor) ** 2
-        self.R_len[i] = m
+        if self.row[i] < 0:
+            self.row[i] = self.table.new_row()
+        self.table.store(self.row[i], r, self.params[i].v0_factor)
         self.route[i] = r
 
     # -- agents ---------------------------------------------------------------
@@ -327,6 +369,8 @@ class Sim:
         self.lc_intent.append(None)
         self.left_scene.append(False)
         self.acc.append(0.0)
+        self.row.append(-1)
+        self.margin.append(params.margin if params is not None else 0.0)
         return len(self.kind) - 1
 
     def add_mover(self, route: Route, s, v, size, otype, params):
@@ -367,47 +411,6 @@ class Sim:
         yaw = h + (np.arctan2(dd, v) if v > 0.5 else 0.0)
         return (p[0], p[1], yaw, vel[0], vel[1])
 
-    def _poses(self, idx):
-        """Vectorised `_route_pose` for movers `idx` (writes `self.pose`)."""
-        if not idx:
-            return
-        ix = np.asarray(idx, int)
-        s = np.array([self.s[i] for i in idx])
-        f = np.minimum(s / DS, self.R_len[ix] - 1.001)
-        k = f.astype(int)
-        w = f - k
-        xy = self.R_xy[ix, k] * (1 - w)[:, None] + self.R_xy[ix, k + 1] * w[:, None]
-        h = np.where(w < 0.5, self.R_h[ix, k], self.R_h[ix, k + 1])
-        d = np.array([self.d[i] for i in idx])
-        dd = np.zeros(len(idx))
-        for n, i in enumerate(idx):
-            if self.lc[i] is not None:
-                te, dur, d0 = self.lc[i]
-                x = min(te / dur, 1.0)
-                d[n] = d0 * (1 - (10 * x**3 - 15 * x**4 + 6 * x**5))
-                dd[n] = -d0 * (30 * x**2 - 60 * x**3 + 30 * x**4) / dur
-                self.d[i] = d[n]
-        c, sn = np.cos(h), np.sin(h)
-        px = xy[:, 0] - d * sn
-        py = xy[:, 1] + d * c
-        v = np.array([self.v[i] for i in idx])
-        vx = v * c - dd * sn
-        vy = v * sn + dd * c
-        yaw = h + np.where(v > 0.5, np.arctan2(dd, np.maximum(v, 1e-9)), 0.0)
-        for i, pose in zip(
-            idx,
-            zip(
-                px.tolist(),
-                py.tolist(),
-                yaw.tolist(),
-                vx.tolist(),
-                vy.tolist(),
-                strict=True,
-            ),
-            strict=True,
-        ):
-            self.pose[i] = pose
-
     def _ped_pose(self, i, v):
         path, h, cum, _, _ = self.ped_path[i]
         s = self.s[i]
@@ -419,49 +422,42 @@ class Sim:
 
     # -- one step -------------------------------------------------------------
 
-    def _arrays(self):
-        n = len(self.kind)
-        act = np.array(self.active)
-        pose = np.array([p if p is not None else (0, 0, 0, 0, 0) for p in self.pose])
-        size = np.array(self.size)
-        return n, act, pose, size
-
-    def _windows(self, mv, k0):
-        """The look-ahead windows of movers `mv (M,)` at route samples `k0 (M,)`."""
-        return Windows(self, mv, k0)
-
     def lane_of(self, i):
         r = self.route[i]
         k = min(int(self.s[i] / DS), len(r.lane_at) - 1)
         return int(r.lane_at[k])
 
     def step(self):
-        n, act, pose, size = self._arrays()
+        step_all([self])
+
+    def _snapshot(self):
+        """Arrays of the agents at the start of a step (`_Snapshot`)."""
+        n = len(self.kind)
+        act = np.array(self.active)
+        pose = np.array([p if p is not None else (0, 0, 0, 0, 0) for p in self.pose])
         kinds = np.array(self.kind)
         mv = np.nonzero(act & (kinds == MOVER))[0]
-        movers = mv.tolist()
-        obst = np.nonzero(act)[0]
-        W = None
-        lane_now = np.full(n, -2)
-        if movers:
-            s_mv = np.array([self.s[i] for i in movers])
-            W = self._windows(mv, (s_mv / DS).astype(int))
-            lane_now[mv] = W.lane_now
-        self._lane_now = lane_now
-        gap_lead = np.full(n, np.inf)
-        v_lead = np.zeros(n)
-        if movers and len(obst) > 1:
-            self._kind_arr = kinds
-            self._margin_arr = np.array(
-                [p.margin if p is not None else 0.0 for p in self.params]
-            )
-            gap_lead, v_lead = self._leaders(mv, obst, pose, size, W, gap_lead, v_lead)
-        self._pedestrians(W, mv, pose, size)
-        acc = np.zeros(n)
-        if movers:
-            vmax = np.sqrt(W.vlim_sq + _ANTICIPATION[None])
-            v0 = np.maximum(np.min(np.where(W.valid, vmax, np.inf), axis=1), 0.5)
-            self._v0 = v0.tolist()
+        return _Snapshot(
+            n=n,
+            pose=pose,
+            size=np.array(self.size),
+            kinds=kinds,
+            mv=mv,
+            movers=mv.tolist(),
+            obst=np.nonzero(act)[0],
+        )
+
+    def _agent_phase(self, snap, W, v0, gap_lead, v_lead):
+        """Pedestrians, accelerations, lane changes and integration of one step.
+
+        Sequential per agent (each may commit to a junction or change lanes
+        before the next one decides). `W` holds this simulation's movers'
+        windows, `v0` their desired speeds (list), `gap_lead` / `v_lead (n,)`.
+        """
+        self._pedestrians(W, snap.mv, snap.pose, snap.size)
+        movers = snap.movers
+        acc = np.zeros(snap.n)
+        self._v0 = v0
         gap_l, v_l = gap_lead.tolist(), v_lead.tolist()
         for r_i, i in enumerate(movers):
             acc[i] = self._accel(i, r_i, W, gap_l[i], v_l[i])
@@ -474,122 +470,6 @@ class Sim:
                 self._mobil(i, acc, gap_lead, v_lead)
         for i in movers:
             self._integrate(i, acc_l[i])
-        self._poses([i for i in movers if self.active[i]])
-        self.t += DT
-
-    def _leaders(self, mv, obst, pose, size, W, gap_lead, v_lead):
-        """Gap to (and speed of) the nearest blocking object ahead of each mover.
-
-        `mv (M,)` movers, `obst (O,)` active objects, `pose (n, 5)`, `size
-        (n, 3)`, `W` the movers' look-ahead windows (`_windows`). Writes
-        `gap_lead (n,)` / `v_lead (n,)` at the movers that have a leader.
-
-        The broad phases run on the dense (mover, object) grid; pairs are then
-        listed mover-major in object order, the order ties are broken in.
-        """
-        R_xy, wvalid = self.R_xy, W.valid
-        cx, cy = pose[:, 0], pose[:, 1]
-        dist = np.hypot(
-            cx[obst][None] - cx[mv][:, None], cy[obst][None] - cy[mv][:, None]
-        )
-        keep = (mv[:, None] != obst[None]) & (dist < STRIDE * DS * WIN + 12.0)
-        if not keep.any():
-            return gap_lead, v_lead
-        ped_o = self._kind_arr[obst] == PED
-        cj_o = pose[obst, :2]
-        # Coarse filter: is the object near the coarse look-ahead polyline at all?
-        coarse = slice(0, WIN, 6)
-        reach = (
-            0.5 * np.hypot(size[obst, 0], size[obst, 1])[None]
-            + (size[mv, 1] / 2)[:, None]
-            + 6.5
-        )
-        cw_xy = W.coarse_xy(6)
-        cw_x, cw_y = cw_xy[..., 0], cw_xy[..., 1]
-        cw_valid = wvalid[:, coarse]
-
-        def nearest_coarse(c):  # c (K, 2) -> argmin (M, K), distance (M, K)
-            rx = c[None, :, None, 0] - cw_x[:, None]
-            ry = c[None, :, None, 1] - cw_y[:, None]
-            d2c = np.where(cw_valid[:, None], rx * rx + ry * ry, np.inf)
-            return np.argmin(d2c, 2), np.sqrt(np.min(d2c, 2))
-
-        kk0, dmin0 = nearest_coarse(cj_o)
-        near = dmin0 < reach
-        kk1 = kk0
-        peds = np.nonzero(ped_o)[0]
-        cjp_o = cj_o
-        if len(peds):  # pedestrians are also checked 2 s ahead
-            cjp_o = cj_o.copy()
-            cjp_o[peds] = cj_o[peds] + 2.0 * pose[obst[peds], 3:5]
-            kkp, dminp = nearest_coarse(cjp_o[peds])
-            near[:, peds] |= dminp < reach[:, peds]
-            kk1 = kk0.copy()
-            kk1[:, peds] = kkp
-        pi, po = np.nonzero(keep & near)
-        if len(pi) == 0:
-            return gap_lead, v_lead
-        pj = obst[po]
-        i_g = mv[pi]
-        ped = ped_o[po]
-        local = np.arange(-6, 7)
-        lane_j = self._lane_now
-        walking = ped & (np.hypot(pose[pj, 3], pose[pj, 4]) > 0.2)
-        margin = self._margin_arr[i_g] + 0.9 * walking
-        dpsi_base = pose[pj, 2]
-        hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
-        hl_i, hw_i = size[i_g, 0] / 2, size[i_g, 1] / 2
-        vj_xy = pose[pj, 3:5]
-        # One row per pair, then the pedestrian pairs again at their predicted
-        # positions (a second candidate, taken where its gap is smaller).
-        on_ped = np.nonzero(ped)[0]
-        q = np.concatenate([np.arange(len(pi)), on_ped])
-        c = np.concatenate([cj_o[po], cjp_o[po[on_ped]]])
-        kk = np.concatenate([kk0[pi, po], kk1[pi[on_ped], po[on_ped]]])
-        pq = pi[q]
-        widx = np.minimum(np.maximum(kk[:, None] * 6 + local[None], 0), WIN - 1)
-        rows = mv[pq]
-        rel = c[:, None, :] - R_xy[rows[:, None], W.samples(pq[:, None], widx)]
-        d2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]
-        d2 = np.where(wvalid[pq[:, None], widx], d2, np.inf)
-        kl = np.argmin(d2, axis=1)
-        ar = np.arange(len(q))
-        k = widx[ar, kl]
-        rk = rel[ar, kl]
-        k_route = W.samples(pq, k)
-        hk = self.R_h[rows, k_route]
-        ct, st = np.cos(hk), np.sin(hk)
-        lon = rk[:, 0] * ct + rk[:, 1] * st
-        lat = rk[:, 1] * ct - rk[:, 0] * st
-        dpsi = dpsi_base[q] - hk
-        sin_d, cos_d = np.sin(dpsi), np.cos(dpsi)
-        ext_lat = np.abs(hl_j[q] * sin_d) + np.abs(hw_j[q] * cos_d)
-        ext_lon = np.abs(hl_j[q] * cos_d) + np.abs(hw_j[q] * sin_d)
-        blocking = np.abs(lat) < hw_i[q] + ext_lat + margin[q]
-        lane_k = self.R_lane[rows, k_route]
-        blocking |= (lane_k == lane_j[pj[q]]) & (np.abs(lat) < 4.5)
-        s_ahead = k * STRIDE * DS + lon
-        ahead = (s_ahead > -0.2) & ~((k == WIN - 1) & (lon > 1.0))
-        gap = s_ahead - hl_i[q] - ext_lon
-        ok = blocking & ahead & (s_ahead + ext_lon > hl_i[q] - 0.5)
-        g = np.where(ok, gap, np.inf)
-        vj = vj_xy[q, 0] * ct + vj_xy[q, 1] * st
-        v_ok = np.maximum(vj, 0.0) * (~ped[q])
-        n_p = len(pi)
-        best_gap = g[:n_p]
-        best_v = np.where(best_gap < np.inf, v_ok[:n_p], 0.0)
-        if len(on_ped):
-            g2, old = g[n_p:], best_gap[on_ped]
-            better = g2 < old
-            best_gap[on_ped] = np.where(better, g2, old)
-            best_v[on_ped] = np.where(better, v_ok[n_p:], best_v[on_ped])
-        order = np.lexsort((best_gap, i_g))
-        i_s, g_s, v_s = i_g[order], best_gap[order], best_v[order]
-        first = np.ones(len(i_s), bool)
-        first[1:] = i_s[1:] != i_s[:-1]
-        gap_lead[i_s[first]] = g_s[first]
-        v_lead[i_s[first]] = v_s[first]
-        return gap_lead, v_lead
 
     def _front_dist(self, i, s_event):
         return s_event - self.s[i] - self.size[i][0] / 2
@@ -881,3 +761,227 @@ class Sim:
                 frame[i, :5] = self.pose[i]
                 frame[i, 5] = 1.0
         self.history.append(frame)
+
+
+# ----------------------------------------------------------------------------
+# One step of several simulations at once
+
+
+@dataclasses.dataclass
+class _Snapshot:
+    n: int
+    pose: np.ndarray  # (n, 5)
+    size: np.ndarray  # (n, 3)
+    kinds: np.ndarray  # (n,)
+    mv: np.ndarray  # active movers (M,)
+    movers: list
+    obst: np.ndarray  # active objects (O,)
+
+
+def step_all(sims: list) -> None:
+    """Advances the simulations `sims` by one step each.
+
+    The simulations share one `RouteTable`; their array work (look-ahead
+    windows, leaders, desired speeds, poses) runs batched, their per-agent
+    decisions one simulation after the other. Each simulation evolves exactly
+    as if stepped alone.
+    """
+    table = sims[0].table
+    snaps = [sim._snapshot() for sim in sims]
+    offsets = np.cumsum([0] + [sn.n for sn in snaps])
+    m_off = np.cumsum([0] + [len(sn.mv) for sn in snaps])
+    cat = (lambda xs: xs[0]) if len(sims) == 1 else np.concatenate
+    pose = cat([sn.pose for sn in snaps])
+    size = cat([sn.size for sn in snaps])
+    kinds = cat([sn.kinds for sn in snaps])
+    mv = cat([sn.mv + o for sn, o in zip(snaps, offsets, strict=False)])
+    n_all = int(offsets[-1])
+    W = None
+    lane_now = np.full(n_all, -2)
+    gap_lead = np.full(n_all, np.inf)
+    v_lead = np.zeros(n_all)
+    v0 = []
+    if len(mv):
+        rows = cat(
+            [np.array(sim.row)[sn.mv] for sim, sn in zip(sims, snaps, strict=False)]
+        )
+        s_mv = np.array(
+            [sim.s[i] for sim, sn in zip(sims, snaps, strict=False) for i in sn.movers]
+        )
+        W = Windows(table, rows, (s_mv / DS).astype(int))
+        lane_now[mv] = W.lane_now
+        # Each mover's candidate obstacles: the active objects of its own simulation.
+        o_max = max(len(sn.obst) for sn in snaps)
+        ob_sim = np.full((len(sims), o_max), -1)
+        for b, (sn, o) in enumerate(zip(snaps, offsets, strict=False)):
+            ob_sim[b, : len(sn.obst)] = sn.obst + o
+        sim_of_mover = np.repeat(np.arange(len(sims)), np.diff(m_off))
+        ob = ob_sim[sim_of_mover]
+        margin = cat([np.array(sim.margin) for sim in sims])
+        _leaders(
+            table, mv, ob, pose, size, kinds, margin, lane_now, W, gap_lead, v_lead
+        )
+        vmax = np.sqrt(W.vlim_sq + _ANTICIPATION[None])
+        v0 = np.maximum(np.min(np.where(W.valid, vmax, np.inf), axis=1), 0.5).tolist()
+    for b, (sim, sn) in enumerate(zip(sims, snaps, strict=False)):
+        lo, hi = int(offsets[b]), int(offsets[b + 1])
+        m_lo, m_hi = int(m_off[b]), int(m_off[b + 1])
+        sim._agent_phase(
+            sn,
+            None if W is None or m_lo == m_hi else W.part(m_lo, m_hi),
+            v0[m_lo:m_hi],
+            gap_lead[lo:hi],
+            v_lead[lo:hi],
+        )
+    _poses(
+        table,
+        [
+            (sim, [i for i in sn.movers if sim.active[i]])
+            for sim, sn in zip(sims, snaps, strict=False)
+        ],
+    )
+    for sim in sims:
+        sim.t += DT
+
+
+def _poses(table: RouteTable, groups: list) -> None:
+    """Poses of movers on their routes: `groups` = [(sim, [agent, ...])].
+
+    Writes each agent's `pose` (and its lateral offset `d` while changing lanes).
+    """
+    items = [(sim, i) for sim, idx in groups for i in idx]
+    if not items:
+        return
+    ix = np.array([sim.row[i] for sim, i in items])
+    s = np.array([sim.s[i] for sim, i in items])
+    f = np.minimum(s / DS, table.len[ix] - 1.001)
+    k = f.astype(int)
+    w = f - k
+    xy = table.xy[ix, k] * (1 - w)[:, None] + table.xy[ix, k + 1] * w[:, None]
+    h = np.where(w < 0.5, table.h[ix, k], table.h[ix, k + 1])
+    d = np.array([sim.d[i] for sim, i in items])
+    dd = np.zeros(len(items))
+    for n, (sim, i) in enumerate(items):
+        if sim.lc[i] is not None:
+            te, dur, d0 = sim.lc[i]
+            x = min(te / dur, 1.0)
+            d[n] = d0 * (1 - (10 * x**3 - 15 * x**4 + 6 * x**5))
+            dd[n] = -d0 * (30 * x**2 - 60 * x**3 + 30 * x**4) / dur
+            sim.d[i] = d[n]
+    c, sn = np.cos(h), np.sin(h)
+    px = xy[:, 0] - d * sn
+    py = xy[:, 1] + d * c
+    v = np.array([sim.v[i] for sim, i in items])
+    vx = v * c - dd * sn
+    vy = v * sn + dd * c
+    yaw = h + np.where(v > 0.5, np.arctan2(dd, np.maximum(v, 1e-9)), 0.0)
+    poses = zip(
+        px.tolist(), py.tolist(), yaw.tolist(), vx.tolist(), vy.tolist(), strict=True
+    )
+    for (sim, i), p in zip(items, poses, strict=True):
+        sim.pose[i] = p
+
+
+def _leaders(table, mv, ob, pose, size, kinds, margin, lane_now, W, gap_lead, v_lead):
+    """Gap to (and speed of) the nearest blocking object ahead of each mover.
+
+    `mv (M,)` movers; `ob (M, K)` each mover's candidate objects (-1: none),
+    in agent order; `pose (n, 5)`, `size (n, 3)`, `kinds`, `margin`, `lane_now
+    (n,)` per agent; `W` the movers' windows. Writes `gap_lead` / `v_lead (n,)`
+    at the movers that have a leader. Pairs are listed mover-major in object
+    order, the order ties are broken in.
+    """
+    cx, cy = pose[:, 0], pose[:, 1]
+    has = ob >= 0
+    dist = np.hypot(cx[ob] - cx[mv][:, None], cy[ob] - cy[mv][:, None])
+    keep = has & (mv[:, None] != ob) & (dist < STRIDE * DS * WIN + 12.0)
+    if not keep.any():
+        return
+    ped_o = has & (kinds[ob] == PED)
+    cj_o = pose[ob, :2]  # (M, K, 2)
+    # Coarse filter: is the object near the coarse look-ahead polyline at all?
+    coarse = slice(0, WIN, 6)
+    reach = 0.5 * np.hypot(size[ob, 0], size[ob, 1]) + (size[mv, 1] / 2)[:, None] + 6.5
+    cw_xy = W.coarse_xy(6)
+    cw_x, cw_y = cw_xy[..., 0], cw_xy[..., 1]
+    cw_valid = W.valid[:, coarse]
+    rx = cj_o[..., None, 0] - cw_x[:, None]
+    ry = cj_o[..., None, 1] - cw_y[:, None]
+    d2c = np.where(cw_valid[:, None], rx * rx + ry * ry, np.inf)  # (M, K, C)
+    kk0 = np.argmin(d2c, 2)
+    near = np.sqrt(np.min(d2c, 2)) < reach
+    kk1 = kk0
+    cjp_o = cj_o
+    pm, pk = np.nonzero(ped_o)
+    if len(pm):  # pedestrians are also checked 2 s ahead
+        cjp = cj_o[pm, pk] + 2.0 * pose[ob[pm, pk], 3:5]
+        rx = cjp[:, None, 0] - cw_x[pm]
+        ry = cjp[:, None, 1] - cw_y[pm]
+        d2p = np.where(cw_valid[pm], rx * rx + ry * ry, np.inf)
+        near[pm, pk] |= np.sqrt(np.min(d2p, 1)) < reach[pm, pk]
+        kk1 = kk0.copy()
+        kk1[pm, pk] = np.argmin(d2p, 1)
+        cjp_o = cj_o.copy()
+        cjp_o[pm, pk] = cjp
+    pi, po = np.nonzero(keep & near)
+    if len(pi) == 0:
+        return
+    pj = ob[pi, po]
+    i_g = mv[pi]
+    ped = ped_o[pi, po]
+    local = np.arange(-6, 7)
+    walking = ped & (np.hypot(pose[pj, 3], pose[pj, 4]) > 0.2)
+    margin = margin[i_g] + 0.9 * walking
+    dpsi_base = pose[pj, 2]
+    hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
+    hl_i, hw_i = size[i_g, 0] / 2, size[i_g, 1] / 2
+    vj_xy = pose[pj, 3:5]
+    # One row per pair, then the pedestrian pairs again at their predicted
+    # positions (a second candidate, taken where its gap is smaller).
+    on_ped = np.nonzero(ped)[0]
+    q = np.concatenate([np.arange(len(pi)), on_ped])
+    c = np.concatenate([cj_o[pi, po], cjp_o[pi[on_ped], po[on_ped]]])
+    kk = np.concatenate([kk0[pi, po], kk1[pi[on_ped], po[on_ped]]])
+    pq = pi[q]
+    widx = np.minimum(np.maximum(kk[:, None] * 6 + local[None], 0), WIN - 1)
+    rows = W.rows[pq]
+    rel = c[:, None, :] - table.xy[rows[:, None], W.samples(pq[:, None], widx)]
+    d2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]
+    d2 = np.where(W.valid[pq[:, None], widx], d2, np.inf)
+    kl = np.argmin(d2, axis=1)
+    ar = np.arange(len(q))
+    k = widx[ar, kl]
+    rk = rel[ar, kl]
+    k_route = W.samples(pq, k)
+    hk = table.h[rows, k_route]
+    ct, st = np.cos(hk), np.sin(hk)
+    lon = rk[:, 0] * ct + rk[:, 1] * st
+    lat = rk[:, 1] * ct - rk[:, 0] * st
+    dpsi = dpsi_base[q] - hk
+    sin_d, cos_d = np.sin(dpsi), np.cos(dpsi)
+    ext_lat = np.abs(hl_j[q] * sin_d) + np.abs(hw_j[q] * cos_d)
+    ext_lon = np.abs(hl_j[q] * cos_d) + np.abs(hw_j[q] * sin_d)
+    blocking = np.abs(lat) < hw_i[q] + ext_lat + margin[q]
+    lane_k = table.lane[rows, k_route]
+    blocking |= (lane_k == lane_now[pj[q]]) & (np.abs(lat) < 4.5)
+    s_ahead = k * STRIDE * DS + lon
+    ahead = (s_ahead > -0.2) & ~((k == WIN - 1) & (lon > 1.0))
+    gap = s_ahead - hl_i[q] - ext_lon
+    ok = blocking & ahead & (s_ahead + ext_lon > hl_i[q] - 0.5)
+    g = np.where(ok, gap, np.inf)
+    vj = vj_xy[q, 0] * ct + vj_xy[q, 1] * st
+    v_ok = np.maximum(vj, 0.0) * (~ped[q])
+    n_p = len(pi)
+    best_gap = g[:n_p]
+    best_v = np.where(best_gap < np.inf, v_ok[:n_p], 0.0)
+    if len(on_ped):
+        g2, old = g[n_p:], best_gap[on_ped]
+        better = g2 < old
+        best_gap[on_ped] = np.where(better, g2, old)
+        best_v[on_ped] = np.where(better, v_ok[n_p:], best_v[on_ped])
+    order = np.lexsort((best_gap, i_g))
+    i_s, g_s, v_s = i_g[order], best_gap[order], best_v[order]
+    first = np.ones(len(i_s), bool)
+    first[1:] = i_s[1:] != i_s[:-1]
+    gap_lead[i_s[first]] = g_s[first]
+    v_lead[i_s[first]] = v_s[first]
