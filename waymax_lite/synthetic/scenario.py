@@ -512,10 +512,38 @@ def _simulate_many(split, jobs, cfg, extra_steps=0):
     return [ep[:-1] for ep in eps]
 
 
-def _log_arrays(sim, sdc, cfg, start=0):
+@dataclasses.dataclass
+class _EpisodeLogs:
+    """The logs of all recorded steps of an episode and their per-step checks.
+
+    A window's arrays are the columns `start : start + 91` (every check below
+    is per step or per pair of objects at one step, so a window's result is
+    the same as if computed from the window alone).
+
+    Attributes (n objects, T recorded steps):
+      x, y, yaw, vx, vy: `(n, T)`; valid `(n, T)` (within sensor range of the
+        SDC; the SDC where recorded).
+      size: `(n, 3)`; vehicle `(n,)`: non-SDC vehicles.
+      offroad: `(n, T)` a corner off the road (SDC and vehicles, valid steps).
+      overlaps: `(K, 3)` rows (t, i, j) of overlapping valid boxes.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    valid: np.ndarray
+    size: np.ndarray
+    vehicle: np.ndarray
+    offroad: np.ndarray
+    overlaps: np.ndarray
+
+
+def _episode_logs(sim, sdc, cfg, edges) -> _EpisodeLogs:
     n = len(sim.kind)
-    H = np.zeros((NUM_T, n, 6))
-    for t, fr in enumerate(sim.history[start : start + NUM_T]):
+    H = np.zeros((len(sim.history), n, 6))
+    for t, fr in enumerate(sim.history):
         H[t, : len(fr)] = fr
     H = H.transpose(1, 0, 2)  # (n, T, 6)
     x, y, yaw, vx, vy = (H[..., k] for k in range(5))
@@ -525,7 +553,17 @@ def _log_arrays(sim, sdc, cfg, start=0):
     d = np.hypot(x - x[sdc], y - y[sdc])
     valid &= d <= cfg.sensor_range
     valid[sdc] = H[sdc, :, 5] > 0.5
-    return x, y, yaw, vx, vy, valid, size
+    otype = np.array(sim.otype)
+    vehicle = (otype == traffic.VEHICLE) & (np.arange(n) != sdc)
+    checked = valid & (vehicle | (np.arange(n) == sdc))[:, None]
+    offroad = np.zeros_like(valid)
+    if len(edges[0]) and checked.any():
+        ii, tt = np.nonzero(checked)
+        c = _corners(x[ii, tt], y[ii, tt], yaw[ii, tt], size[ii, 0], size[ii, 1])
+        sd = edge_signed_distance(c.reshape(-1, 2), edges).reshape(-1, 4)
+        offroad[ii, tt] = (sd > 0).any(1)
+    overlaps = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
+    return _EpisodeLogs(x, y, yaw, vx, vy, valid, size, vehicle, offroad, overlaps)
 
 
 def _edge_arrays(rg):
@@ -542,15 +580,6 @@ def _edge_arrays(rg):
         rg["ids"][m],
         cKDTree(exy if len(exy) else np.zeros((1, 2))),
     )
-
-
-def _offroad_steps(x, y, yaw, size, valid, edges, i):
-    ts = np.nonzero(valid[i])[0]
-    if len(ts) == 0 or len(edges[0]) == 0:
-        return np.zeros(0, bool), ts
-    c = _corners(x[i, ts], y[i, ts], yaw[i, ts], size[i, 0], size[i, 1]).reshape(-1, 2)
-    sd = edge_signed_distance(c, edges).reshape(len(ts), 4)
-    return (sd > 0).any(1), ts
 
 
 def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig()):
@@ -658,7 +687,7 @@ def _episode_windows(
 
     # The roadgraph depends on the network only: built once per episode.
     rg = build_roadgraph(sim_out[1], cfg.max_num_rg_points)
-    edges = _edge_arrays(rg)
+    logs = _episode_logs(sim_out[2], sim_out[3], cfg, _edge_arrays(rg))
     out = []
     for w in range(num_windows):
         if num_windows == 1:
@@ -669,7 +698,7 @@ def _episode_windows(
                 np.random.SeedSequence([seed, int(index), attempt, 1000 + w])
             )
         res = _window(
-            split, index, cfg, sim_out, rg, edges, rng, w * stride, attempt, evaluation
+            split, index, cfg, sim_out, rg, logs, rng, w * stride, attempt, evaluation
         )
         if isinstance(res, str):
             last_err = res
@@ -680,37 +709,39 @@ def _episode_windows(
     return out, last_err
 
 
-def _window(split, index, cfg, sim_out, rg, edges, rng, start, attempt, evaluation):
+def _window(split, index, cfg, sim_out, rg, logs, rng, start, attempt, evaluation):
     """One accepted window `(flat, info)`, or the reason (str) it is rejected.
 
-    `rg` is the episode's roadgraph (`build_roadgraph`), `edges` its road
-    edges (`_edge_arrays`); the window's flat gets its own copy of `rg`.
+    `rg` is the episode's roadgraph (`build_roadgraph`; the window's flat gets
+    its own copy), `logs` its `_EpisodeLogs`.
     """
     _, net, sim, sdc, layout, movement, lc, sdc_lanes = sim_out
-    x, y, yaw, vx, vy, valid, size = _log_arrays(sim, sdc, cfg, start)
+    steps = slice(start, start + NUM_T)
+    x, y, yaw, vx, vy, valid = (
+        a[:, steps].copy()
+        for a in (logs.x, logs.y, logs.yaw, logs.vx, logs.vy, logs.valid)
+    )
+    size = logs.size
     if not valid[sdc].all():
         return "sdc left the map"
     rg = {k: v.copy() for k, v in rg.items()}
-    off, _ = _offroad_steps(x, y, yaw, size, valid, edges, sdc)
-    if off.any():
+    if logs.offroad[sdc, steps].any():
         return "sdc offroad"
     n = len(sim.kind)
-    otype = np.array(sim.otype)
     # vehicles offroad (raw rate) -> removed
-    veh = np.array([i != sdc and otype[i] == traffic.VEHICLE for i in range(n)])
-    m = valid & veh[:, None]
+    m = valid & logs.vehicle[:, None]
     raw_steps = int(m.sum())
     raw_off = dropped_off = 0
-    if raw_steps and len(edges[0]):
-        ii, tt = np.nonzero(m)
-        c = _corners(x[ii, tt], y[ii, tt], yaw[ii, tt], size[ii, 0], size[ii, 1])
-        sd = edge_signed_distance(c.reshape(-1, 2), edges).reshape(-1, 4)
-        off_steps = (sd > 0).any(1)
+    dropped = np.zeros(n, bool)
+    if raw_steps:
+        off_steps = logs.offroad[:, steps] & m
         raw_off = int(off_steps.sum())
-        bad = np.unique(ii[off_steps])
-        valid[bad] = False
-        dropped_off = len(bad)
-    pairs = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
+        dropped = off_steps.any(1)
+        valid[dropped] = False
+        dropped_off = int(dropped.sum())
+    t, i, j = logs.overlaps.T
+    in_window = (t >= start) & (t < start + NUM_T) & ~dropped[i] & ~dropped[j]
+    pairs = logs.overlaps[in_window] - np.array([start, 0, 0])
     if len(pairs) and (pairs[:, 1:] == sdc).any() and attempt < cfg.max_attempts - 1:
         return "sdc overlap"
     dropped_ov = 0
