@@ -1,18 +1,23 @@
 """Synthetic scenario generation throughput (prints JSON).
 
-Measures, at the default `SyntheticConfig` sizes: scenarios/s generated
-single-threaded (host numpy, including the SimulatorState conversion), the
-CPU time per scene, the time of one batch of 32 (serial; with a fresh 2-process
-pool, start-up included) and the steady-state time per batch of the persistent
-pool of `iterate_batches` (the training stream). Then the training set's
-path: samples/s of `generate_windows` (several 91-step windows per simulated
-episode) and of the sample-store writer (`carplan_jax.data.write_sample_store`:
-windows + features + shards on disk, `--workers` processes, start-up included),
-with the projected time to write `--target` samples. Wall times depend on the
-load of the machine, which is printed.
+By default measures the training set's generator path: CPU ms per sample of
+`generate_windows` (8 windows of 91 steps per simulated episode, stride 10, as
+the sample store writes them; feature building excluded) on fixed
+`synthetic-train` episodes, single-threaded, in a fresh child process per
+round; and, where the checkout has it, of `generate_windows_batch` (episodes
+stepped together). With `--ref DIR` the same child measurement runs on that
+checkout too (its own PYTHONPATH and working directory), the two interleaved
+round by round, and the JSON has the same-run ratios of the medians. The
+projected store times assume `--cores` processes that are CPU-bound.
 
-Usage: python bench/bench_synthetic.py [--num 40] [--batch 32] [--workers 2]
-         [--windows 8] [--stride 10] [--store-scenes 16] [--config cpu]
+`--full` adds the older in-process measurements of this checkout: scenarios/s
+single-threaded, one batch of `--batch` (serial; with a fresh `--workers`
+pool), the persistent pool of `iterate_batches`, `generate_windows` with
+feature building, and the sample-store writer end to end. Wall times depend
+on the load of the machine, which is printed (before and after).
+
+Usage: python bench/bench_synthetic.py [--ref /path/to/checkout] [--rounds 3]
+         [--episodes 6] [--windows 8] [--stride 10] [--full ...]
 """
 
 from __future__ import annotations
@@ -20,14 +25,27 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pathlib
 import platform
+import statistics
+import subprocess
+import sys
 import time
 
-from waymax_lite import synthetic as S
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+STORE_TARGETS = (55_000, 200_000)
 
 
 def main():
     ap = argparse.ArgumentParser()
+    ap.add_argument("--ref", default=None, help="reference checkout to compare")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=6, help="episodes per round")
+    ap.add_argument("--batch-episodes", type=int, default=8)
+    ap.add_argument("--first-episode", type=int, default=5000)
+    ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--full", action="store_true")
     ap.add_argument("--num", type=int, default=40)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--workers", type=int, default=2)
@@ -38,6 +56,147 @@ def main():
     ap.add_argument("--config", default="cpu", help="feature config of the store")
     ap.add_argument("--target", type=int, default=200_000)
     args = ap.parse_args()
+    if args.child:
+        print(json.dumps(_child(args)))
+        return
+    load_before = os.getloadavg()
+    trees = {"this": ROOT}
+    if args.ref:
+        trees["ref"] = pathlib.Path(args.ref).resolve()
+    rounds = {name: [] for name in trees}
+    for _ in range(args.rounds):
+        for name, tree in trees.items():
+            rounds[name].append(_run_child(tree, args))
+    gen = {name: _summary(rs, args) for name, rs in rounds.items()}
+    out = dict(
+        bench="synthetic_generation",
+        generator=dict(
+            split=args.split,
+            episodes_per_round=args.episodes,
+            first_episode=args.first_episode,
+            windows=args.windows,
+            stride=args.stride,
+            rounds=args.rounds,
+            trees={name: _tree_info(tree) for name, tree in trees.items()},
+            **gen,
+        ),
+    )
+    if args.ref:
+        ref = gen["ref"]["single_ms_per_sample"]
+        out["generator"]["ratio_ref_over_this"] = {
+            k: round(ref / gen["this"][k], 2)
+            for k in ("single_ms_per_sample", "batched_ms_per_sample")
+            if gen["this"].get(k)
+        }
+    if args.full:
+        out["full"] = _full(args)
+    out.update(_machine(load_before))
+    print(json.dumps(out, indent=2))
+
+
+def _run_child(tree: pathlib.Path, args) -> dict:
+    """One round of `_child` in a fresh process on checkout `tree`."""
+    env = dict(os.environ, PYTHONPATH=str(tree), JAX_PLATFORMS="cpu")
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        env[var] = "1"  # per core
+    cmd = [sys.executable, str(ROOT / "bench" / "bench_synthetic.py")]
+    cmd += ["--child", "gen", "--split", args.split, "--episodes", str(args.episodes)]
+    cmd += ["--batch-episodes", str(args.batch_episodes)]
+    cmd += ["--first-episode", str(args.first_episode)]
+    cmd += ["--windows", str(args.windows), "--stride", str(args.stride)]
+    res = subprocess.run(
+        cmd, cwd=tree, env=env, capture_output=True, text=True, check=True
+    )
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _child(args) -> dict:
+    """CPU ms per generated sample on this process's `waymax_lite` (one round)."""
+    from waymax_lite import synthetic as S  # noqa: PLC0415
+
+    cfg = S.SyntheticConfig()
+    # First-call costs (imports, caches) are paid before timing.
+    S.generate_windows(args.split, 10**6, cfg, args.windows, args.stride)
+    first = args.first_episode
+    single = range(first, first + args.episodes)
+    c0, samples = time.process_time(), 0
+    for i in single:
+        try:
+            samples += len(
+                S.generate_windows(args.split, i, cfg, args.windows, args.stride)
+            )
+        except S.GenerationError:
+            pass
+    out = dict(single_ms_per_sample=1000 * (time.process_time() - c0) / max(samples, 1))
+    out["single_samples"] = samples
+    if hasattr(S, "generate_windows_batch"):
+        batch = range(first, first + args.batch_episodes)
+        c0 = time.process_time()
+        res = S.generate_windows_batch(
+            args.split, batch, cfg, args.windows, args.stride
+        )
+        n = sum(len(r) for r in res)
+        out["batched_ms_per_sample"] = 1000 * (time.process_time() - c0) / max(n, 1)
+        out["batched_samples"] = n
+    return out
+
+
+def _summary(rounds: list, args) -> dict:
+    """Medians over rounds and the projected store times on `args.cores` cores."""
+    out = {}
+    for key in ("single_ms_per_sample", "batched_ms_per_sample"):
+        vals = [r[key] for r in rounds if key in r]
+        if not vals:
+            continue
+        med = statistics.median(vals)
+        out[key] = round(med, 2)
+        out[key.replace("_ms_per_sample", "_rounds_ms")] = [round(v, 2) for v in vals]
+        out[key.replace("ms_per_sample", "store_minutes")] = {
+            str(n): round(n * med / 1000 / args.cores / 60, 1) for n in STORE_TARGETS
+        }
+    out["samples_per_round"] = rounds[0].get("single_samples")
+    return out
+
+
+def _tree_info(tree: pathlib.Path) -> dict:
+    def git(*a):
+        r = subprocess.run(["git", "-C", str(tree), *a], capture_output=True, text=True)
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return dict(
+        path=str(tree),
+        commit=git("rev-parse", "--short", "HEAD"),
+        dirty=None if status is None else bool(status),
+    )
+
+
+def _machine(load_before) -> dict:
+    import numpy  # noqa: PLC0415
+    import scipy  # noqa: PLC0415
+
+    try:
+        from carplan_jax import provenance  # noqa: PLC0415
+
+        cpu = provenance.cpu_model()
+    except ImportError:
+        cpu = platform.processor() or None
+    return dict(
+        cpus=os.cpu_count(),
+        cpu_model=cpu,
+        machine=platform.machine(),
+        python=platform.python_version(),
+        numpy=numpy.__version__,
+        scipy=scipy.__version__,
+        load_avg_before=[round(x, 2) for x in load_before],
+        load_avg_after=[round(x, 2) for x in os.getloadavg()],
+    )
+
+
+def _full(args) -> dict:
+    """The in-process measurements of this checkout (`--full`)."""
+    from waymax_lite import synthetic as S  # noqa: PLC0415
+
     cfg = S.SyntheticConfig()
     S.generate_scenario(args.split, 10**6, cfg)  # warm imports / first-call costs
     t0, c0 = time.perf_counter(), time.process_time()
@@ -71,34 +230,23 @@ def main():
         stream_pool = (time.perf_counter() - t3) / 2
     windows = _windows(args, cfg)
     store = _store(args) if args.store_scenes > 0 else None
-    print(
-        json.dumps(
-            dict(
-                bench="synthetic_generation",
-                config=dict(
-                    max_num_objects=cfg.max_num_objects,
-                    max_num_rg_points=cfg.max_num_rg_points,
-                    num_paths=cfg.num_paths,
-                    points_per_path=cfg.points_per_path,
-                ),
-                scenes=args.num,
-                scenarios_per_s_single_thread=round(args.num / wall, 2),
-                cpu_ms_per_scene=round(1000 * cpu / args.num, 1),
-                batch=args.batch,
-                batch_serial_s=round(batch_serial, 2),
-                batch_pool_s=None if batch_pool is None else round(batch_pool, 2),
-                stream_pool_s_per_batch=None
-                if stream_pool is None
-                else round(stream_pool, 2),
-                pool_workers=args.workers,
-                windows=windows,
-                store=store,
-                cpus=os.cpu_count(),
-                load_avg_1m=round(os.getloadavg()[0], 2),
-                machine=platform.machine(),
-            ),
-            indent=2,
-        )
+    return dict(
+        config=dict(
+            max_num_objects=cfg.max_num_objects,
+            max_num_rg_points=cfg.max_num_rg_points,
+            num_paths=cfg.num_paths,
+            points_per_path=cfg.points_per_path,
+        ),
+        scenes=args.num,
+        scenarios_per_s_single_thread=round(args.num / wall, 2),
+        cpu_ms_per_scene=round(1000 * cpu / args.num, 1),
+        batch=args.batch,
+        batch_serial_s=round(batch_serial, 2),
+        batch_pool_s=None if batch_pool is None else round(batch_pool, 2),
+        stream_pool_s_per_batch=None if stream_pool is None else round(stream_pool, 2),
+        pool_workers=args.workers,
+        windows=windows,
+        store=store,
     )
 
 
@@ -106,6 +254,7 @@ def _windows(args, cfg) -> dict:
     """Samples/s of several windows per episode (single process)."""
     from carplan_jax import config as _config  # noqa: PLC0415
     from carplan_jax import data  # noqa: PLC0415
+    from waymax_lite import synthetic as S  # noqa: PLC0415
 
     n = max(args.num // 4, 2)
     t0, c0, flats = time.perf_counter(), time.process_time(), []
