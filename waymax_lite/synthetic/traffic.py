@@ -215,6 +215,9 @@ def light_state(signal, group, t):
     return 4
 
 
+# Farthest a look-ahead sample lies from the window's first one [m] (the
+# samples are `DS` apart along the route, so no farther in a straight line).
+WIN_REACH = (WIN - 1) * STRIDE * DS + DS
 # v^2 gained by braking comfortably (1.3 m/s^2) over the look-ahead distance.
 _ANTICIPATION = 2 * 1.3 * (np.arange(WIN) * STRIDE * DS)
 
@@ -266,7 +269,7 @@ class Windows:
       valid: `(M, W)` whether the sample lies on the route.
       lane_now: `(M,)` lane id at each mover's current sample.
       vlim_sq: `(M, W)` squared desired speed (speed limit x v0 factor).
-    Positions are gathered on demand (`xy`, `coarse_xy`).
+    Positions are gathered on demand (`coarse_xy`, `part(...).xy_of`).
     """
 
     def __init__(self, table: RouteTable, rows: np.ndarray, k0: np.ndarray):
@@ -277,19 +280,9 @@ class Windows:
         self.valid = idx < ln[:, None]
         self.idx = np.minimum(idx, ln[:, None] - 1)
         self.vlim_sq = table.vlim_sq[rows[:, None], self.idx]
-        self._xy = None
-
-    @property
-    def xy(self) -> np.ndarray:
-        """`(M, W, 2)` positions of all samples."""
-        if self._xy is None:
-            self._xy = self.table.xy[self.rows[:, None], self.idx]
-        return self._xy
 
     def coarse_xy(self, every: int) -> np.ndarray:
         """`(M, ceil(W / every), 2)` positions of every `every`-th sample."""
-        if self._xy is not None:
-            return self._xy[:, ::every]
         return self.table.xy[self.rows[:, None], self.idx[:, ::every]]
 
     def samples(self, r: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -302,13 +295,16 @@ class Windows:
 
 
 class _WindowsPart:
+    """Windows of a contiguous range of movers (one simulation of a batch)."""
+
     def __init__(self, whole: Windows, lo: int, hi: int):
-        self.whole, self.lo, self.hi = whole, lo, hi
+        self.table = whole.table
+        self.rows, self.idx = whole.rows[lo:hi], whole.idx[lo:hi]
         self.valid = whole.valid[lo:hi]
 
-    @property
-    def xy(self) -> np.ndarray:
-        return self.whole.xy[self.lo : self.hi]
+    def xy_of(self, sel: np.ndarray) -> np.ndarray:
+        """`(len(sel), W, 2)` positions of the windows of movers `sel`."""
+        return self.table.xy[self.rows[sel][:, None], self.idx[sel]]
 
 
 class Sim:
@@ -729,20 +725,29 @@ class Sim:
         if path.zone is None or W is None or len(mv) == 0:
             return True
         c, ax, hl, hw = path.zone
-        wvalid = W.valid
-        rel = W.xy - c
-        u = rel @ ax
-        w = rel @ np.array([-ax[1], ax[0]])
         hw_i = size[mv, 1][:, None] / 2
-        inside = (np.abs(u) < hl + 0.5) & (np.abs(w) < hw + hw_i + 0.5) & wvalid
-        has = inside.any(axis=1)
-        k = np.argmax(inside, axis=1)
-        for r_i in np.nonzero(has)[0]:
-            i = mv[r_i]
-            d = k[r_i] * STRIDE * DS - size[i, 0] / 2
-            v = self.v[i]
-            if d < v * v / (2 * 2.0) + 8.0 + v:
-                return False
+        # Only movers whose look-ahead (within `WIN_REACH` of its first sample)
+        # can touch the zone are tested; 2 m of slack covers rounding.
+        first = W.table.xy[W.rows, W.idx[:, 0]]
+        bound = WIN_REACH + hl + hw + hw_i[:, 0] + 2.0
+        cand = np.nonzero(np.hypot(first[:, 0] - c[0], first[:, 1] - c[1]) < bound)[0]
+        if len(cand):
+            rel = W.xy_of(cand) - c
+            u = rel @ ax
+            w = rel @ np.array([-ax[1], ax[0]])
+            inside = (
+                (np.abs(u) < hl + 0.5)
+                & (np.abs(w) < hw + hw_i[cand] + 0.5)
+                & W.valid[cand]
+            )
+            has = inside.any(axis=1)
+            k = np.argmax(inside, axis=1)
+            for r_c in np.nonzero(has)[0]:
+                i = mv[cand[r_c]]
+                d = k[r_c] * STRIDE * DS - size[i, 0] / 2
+                v = self.v[i]
+                if d < v * v / (2 * 2.0) + 8.0 + v:
+                    return False
         # nobody standing on the zone either
         rel = pose[mv, :2] - c
         u = rel @ ax
@@ -905,24 +910,41 @@ def _leaders(table, mv, ob, pose, size, kinds, margin, lane_now, W, gap_lead, v_
     cw_xy = W.coarse_xy(6)
     cw_x, cw_y = cw_xy[..., 0], cw_xy[..., 1]
     cw_valid = W.valid[:, coarse]
-    rx = cj_o[..., None, 0] - cw_x[:, None]
-    ry = cj_o[..., None, 1] - cw_y[:, None]
-    d2c = np.where(cw_valid[:, None], rx * rx + ry * ry, np.inf)  # (M, K, C)
-    kk0 = np.argmin(d2c, 2)
-    near = np.sqrt(np.min(d2c, 2)) < reach
-    kk1 = kk0
+    # Exact pre-filter: an object is near only inside the bounding box of the
+    # valid coarse samples grown by its reach (1 m of slack covers rounding).
+    grow = reach + 1.0
+    lo_x = np.where(cw_valid, cw_x, np.inf).min(1)[:, None] - grow
+    hi_x = np.where(cw_valid, cw_x, -np.inf).max(1)[:, None] + grow
+    lo_y = np.where(cw_valid, cw_y, np.inf).min(1)[:, None] - grow
+    hi_y = np.where(cw_valid, cw_y, -np.inf).max(1)[:, None] + grow
+
+    def in_box(c):  # c (M, K, 2) -> (M, K)
+        cx_, cy_ = c[..., 0], c[..., 1]
+        return (cx_ > lo_x) & (cx_ < hi_x) & (cy_ > lo_y) & (cy_ < hi_y)
+
+    def nearest_coarse(c, pm, pk):  # pairs (pm, pk) at c (P, 2) -> argmin, near
+        rx = c[:, None, 0] - cw_x[pm]
+        ry = c[:, None, 1] - cw_y[pm]
+        d2 = np.where(cw_valid[pm], rx * rx + ry * ry, np.inf)
+        return np.argmin(d2, 1), np.sqrt(np.min(d2, 1)) < reach[pm, pk]
+
     cjp_o = cj_o
-    pm, pk = np.nonzero(ped_o)
-    if len(pm):  # pedestrians are also checked 2 s ahead
-        cjp = cj_o[pm, pk] + 2.0 * pose[ob[pm, pk], 3:5]
-        rx = cjp[:, None, 0] - cw_x[pm]
-        ry = cjp[:, None, 1] - cw_y[pm]
-        d2p = np.where(cw_valid[pm], rx * rx + ry * ry, np.inf)
-        near[pm, pk] |= np.sqrt(np.min(d2p, 1)) < reach[pm, pk]
-        kk1 = kk0.copy()
-        kk1[pm, pk] = np.argmin(d2p, 1)
+    cand = keep & in_box(cj_o)
+    if ped_o.any():  # pedestrians are also checked 2 s ahead
         cjp_o = cj_o.copy()
-        cjp_o[pm, pk] = cjp
+        cjp_o[ped_o] = cj_o[ped_o] + 2.0 * pose[ob[ped_o], 3:5]
+        cand |= keep & ped_o & in_box(cjp_o)
+    # Every pair that can be selected has both of its nearest coarse samples.
+    kk0 = np.zeros(keep.shape, int)
+    near = np.zeros(keep.shape, bool)
+    pm, pk = np.nonzero(cand)
+    kk0[pm, pk], near[pm, pk] = nearest_coarse(cj_o[pm, pk], pm, pk)
+    kk1 = kk0
+    pm, pk = np.nonzero(cand & ped_o)
+    if len(pm):
+        kk1 = kk0.copy()
+        kk1[pm, pk], near_p = nearest_coarse(cjp_o[pm, pk], pm, pk)
+        near[pm, pk] |= near_p
     pi, po = np.nonzero(keep & near)
     if len(pi) == 0:
         return
