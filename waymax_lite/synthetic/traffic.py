@@ -332,6 +332,8 @@ class Sim:
         self.history = []
         self.is_sdc = -1
         self._ped_pose_cache = {}  # ped -> ((s, v), pose): waiting peds keep poses
+        self._peds = []  # pedestrian agents
+        self._ped_xy = {}  # ped -> contiguous x, y of its path
         self.table = RouteTable() if table is None else table
         self.row = []  # agent -> RouteTable row (-1: no route)
         self.margin = []  # agent -> lateral safety margin (0 without params)
@@ -382,6 +384,11 @@ class Sim:
         h = roads.headings(path.xy)
         i = self._new(PED, PEDESTRIAN, size, None, None, None, s, 0.0)
         self.ped_path[i] = (path, h, roads.arclength(path.xy), speed, sidewalk)
+        self._ped_xy[i] = (
+            np.ascontiguousarray(path.xy[:, 0]),
+            np.ascontiguousarray(path.xy[:, 1]),
+        )
+        self._peds.append(i)
         self.ped_wait[i] = wait
         self.pose[i] = self._ped_pose(i, 0.0)
         return i
@@ -408,10 +415,11 @@ class Sim:
         return (p[0], p[1], yaw, vel[0], vel[1])
 
     def _ped_pose(self, i, v):
-        path, h, cum, _, _ = self.ped_path[i]
+        _, h, cum, _, _ = self.ped_path[i]
+        px, py = self._ped_xy[i]
         s = self.s[i]
-        x = np.interp(s, cum, path.xy[:, 0])
-        y = np.interp(s, cum, path.xy[:, 1])
+        x = np.interp(s, cum, px)
+        y = np.interp(s, cum, py)
         k = min(int(np.searchsorted(cum, s)), len(h) - 1)
         yaw = h[k]
         return (x, y, yaw, v * np.cos(yaw), v * np.sin(yaw))
@@ -697,8 +705,11 @@ class Sim:
     # -- pedestrians ----------------------------------------------------------
 
     def _pedestrians(self, W, mv, pose, size):
-        for i in range(len(self.kind)):
-            if not self.active[i] or self.kind[i] != PED:
+        # Crossing checks of this step by zone: pedestrians waiting at the same
+        # crossing (either direction: only |u|, |w| matter) share the answer.
+        safe = {}
+        for i in self._peds:
+            if not self.active[i]:
                 continue
             path, h, cum, speed, sidewalk = self.ped_path[i]
             s = self.s[i]
@@ -710,7 +721,7 @@ class Sim:
             elif (
                 sidewalk
                 or s > path.start_s + 0.05
-                or self._ped_safe(path, W, mv, pose, size)
+                or self._ped_safe_shared(safe, path, W, mv, pose, size)
             ):
                 v = speed
             self.s[i] = min(s + v * DT, cum[-1])
@@ -720,6 +731,15 @@ class Sim:
                 cached = (key, self._ped_pose(i, v))
                 self._ped_pose_cache[i] = cached
             self.pose[i] = cached[1]
+
+    def _ped_safe_shared(self, safe, path, W, mv, pose, size):
+        if path.zone is None:
+            return True
+        c, _, hl, hw = path.zone
+        key = (id(c), hl, hw)
+        if key not in safe:
+            safe[key] = self._ped_safe(path, W, mv, pose, size)
+        return safe[key]
 
     def _ped_safe(self, path, W, mv, pose, size):
         if path.zone is None or W is None or len(mv) == 0:
