@@ -268,10 +268,17 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
     return sdc, movement, side is not None
 
 
-def _spawn_sources(net, rng, sim: traffic.Sim, rate):
-    for ln in net.lanes:
-        if ln.junction or ln.predecessors or ln.kind == roads.LANE_BIKE:
-            continue
+def _source_lanes(net) -> list:
+    """The lanes that new traffic enters the map on."""
+    return [
+        ln
+        for ln in net.lanes
+        if not (ln.junction or ln.predecessors or ln.kind == roads.LANE_BIKE)
+    ]
+
+
+def _spawn_sources(net, rng, sim: traffic.Sim, rate, sources=None):
+    for ln in _source_lanes(net) if sources is None else sources:
         if rng.random() > rate * traffic.DT:
             continue
         start = ln.xy[0]
@@ -499,14 +506,17 @@ def _simulate_many(split, jobs, cfg, extra_steps=0):
         rate = float(rng.uniform(0.05, 0.3))
         eps.append((rng, net, sim, sdc, layout, movement, lc, [], rate))
     sims = [ep[2] for ep in eps]
+    sources = [_source_lanes(ep[1]) for ep in eps]
     total = cfg.warmup_steps + NUM_T + extra_steps
     for k in range(total):
-        for rng, net, sim, sdc, *_, sdc_lanes, rate in eps:
+        for (rng, net, sim, sdc, *_, sdc_lanes, rate), src in zip(
+            eps, sources, strict=True
+        ):
             if k >= cfg.warmup_steps:
                 sim.record()
                 sdc_lanes.append(sim.lane_of(sdc) if sim.active[sdc] else -1)
             if k < total - 1:
-                _spawn_sources(net, rng, sim, rate)
+                _spawn_sources(net, rng, sim, rate, src)
         if k < total - 1:
             traffic.step_all(sims)
     return [ep[:-1] for ep in eps]

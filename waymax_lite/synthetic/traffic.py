@@ -333,6 +333,7 @@ class Sim:
         self.is_sdc = -1
         self._ped_pose_cache = {}  # ped -> ((s, v), pose): waiting peds keep poses
         self._peds = []  # pedestrian agents
+        self._kinds_arr = self._size_arr = np.zeros(0)
         self._ped_xy = {}  # ped -> contiguous x, y of its path
         self.table = RouteTable() if table is None else table
         self.row = []  # agent -> RouteTable row (-1: no route)
@@ -439,12 +440,15 @@ class Sim:
         n = len(self.kind)
         act = np.array(self.active)
         pose = np.array([p if p is not None else (0, 0, 0, 0, 0) for p in self.pose])
-        kinds = np.array(self.kind)
+        if len(self._kinds_arr) != n:  # agents were added (they never change)
+            self._kinds_arr = np.array(self.kind)
+            self._size_arr = np.array(self.size)
+        kinds = self._kinds_arr
         mv = np.nonzero(act & (kinds == MOVER))[0]
         return _Snapshot(
             n=n,
             pose=pose,
-            size=np.array(self.size),
+            size=self._size_arr,
             kinds=kinds,
             mv=mv,
             movers=mv.tolist(),
@@ -460,6 +464,7 @@ class Sim:
         """
         self._pedestrians(W, snap.mv, snap.pose, snap.size)
         movers = snap.movers
+        self._lights_now = {}  # light group -> state at this step's time
         acc = np.zeros(snap.n)
         self._v0 = v0
         gap_l, v_l = gap_lead.tolist(), v_lead.tolist()
@@ -474,9 +479,6 @@ class Sim:
                 self._mobil(i, acc, gap_lead, v_lead)
         for i in movers:
             self._integrate(i, acc_l[i])
-
-    def _front_dist(self, i, s_event):
-        return s_event - self.s[i] - self.size[i][0] / 2
 
     def _occupant(self, j, lane_id, s_conf):
         """Whether mover j is on `lane_id` before passing its conflict point."""
@@ -521,8 +523,9 @@ class Sim:
             a = min(a, idm(v, v0, gap, v - vlead, p))
         # virtual stops
         blocked_at = None
+        s_i, hl_i = self.s[i], self.size[i][0] / 2
         for s_e, kind, pay in r.events:
-            d = self._front_dist(i, s_e)
+            d = s_e - s_i - hl_i  # distance of the front to the event
             if d < -0.5 or d > 90.0:
                 if d < -0.5 and kind == "conflict" and self.commit[i] == pay:
                     # release commitment once the rear has left the lane
@@ -532,7 +535,11 @@ class Sim:
                 continue
             stop = False
             if kind == "light":
-                st = light_state(self.net.signal, self.net.lights[pay]["group"], self.t)
+                group = self.net.lights[pay]["group"]
+                st = self._lights_now.get(group)
+                if st is None:
+                    st = light_state(self.net.signal, group, self.t)
+                    self._lights_now[group] = st
                 if self.go_light[i] == s_e:
                     stop = False
                 elif st == 6:
