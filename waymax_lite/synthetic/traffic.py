@@ -788,10 +788,10 @@ class Sim:
     def record(self):
         n = len(self.kind)
         frame = np.zeros((n, 6))
-        for i in range(n):
-            if self.active[i] and self.pose[i] is not None:
-                frame[i, :5] = self.pose[i]
-                frame[i, 5] = 1.0
+        rec = [i for i in range(n) if self.active[i] and self.pose[i] is not None]
+        if rec:
+            frame[rec, :5] = [self.pose[i] for i in rec]
+            frame[rec, 5] = 1.0
         self.history.append(frame)
 
 
