@@ -6,7 +6,10 @@ held-out scenes each; `synthetic-dev` 1,000 scenes for closed-loop checkpoint
 selection) as a `SimulatorState` with 91 steps at 10 Hz, current
 index 10, an expert SDC, traffic, pedestrians, cyclists, parked cars, traffic
 lights and a roadgraph with WOMD type ids. Each scenario is a pure function of
-(split seed, index).
+(split seed, index). `generate_windows(split, index, config, num_windows,
+stride)` cuts several training windows from one longer episode;
+`generate_windows_batch` does so for many episodes simulated together (faster,
+same arrays).
 """
 
 from waymax_lite.synthetic.roads import LAYOUTS, RoadNetwork, build_network

@@ -9,6 +9,14 @@ unsafe junction conflicts, lane ends. Lane changes are MOBIL-style (incentive
 with politeness, gap acceptance with a safe deceleration bound). Pedestrians
 walk along crosswalk / jaywalk / sidewalk paths and only step onto the road
 when every approaching vehicle can still stop comfortably.
+
+Several simulations can be stepped together (`step_all` over simulations that
+share a `RouteTable`): the array work of a step (look-ahead windows, leaders,
+desired speeds, poses) then runs once for all of them, while each agent's
+decisions stay sequential within its own simulation. The results are
+bit-identical to stepping each simulation alone; the scalar code keeps the
+operations (and Python vs numpy power / hypot calls) of the per-agent
+formulation, since those round differently.
 """
 
 from __future__ import annotations
