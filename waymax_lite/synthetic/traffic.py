@@ -223,9 +223,13 @@ def light_state(signal, group, t):
     return 4
 
 
-# Farthest a look-ahead sample lies from the window's first one [m] (the
-# samples are `DS` apart along the route, so no farther in a straight line).
-WIN_REACH = (WIN - 1) * STRIDE * DS + DS
+# Every COARSE-th look-ahead sample is a coarse one; each sample's anchor is
+# the coarse sample nearest along the route (the last one past the end), at
+# most ANCHOR_REACH metres away (samples are `STRIDE * DS` apart along the
+# route, so no farther in a straight line).
+COARSE = 6
+_ANCHOR = np.minimum((np.arange(WIN) + COARSE // 2) // COARSE, (WIN - 1) // COARSE)
+ANCHOR_REACH = float(np.max(np.abs(np.arange(WIN) - COARSE * _ANCHOR))) * STRIDE * DS
 # v^2 gained by braking comfortably (1.3 m/s^2) over the look-ahead distance.
 _ANTICIPATION = 2 * 1.3 * (np.arange(WIN) * STRIDE * DS)
 
@@ -277,7 +281,7 @@ class Windows:
       valid: `(M, W)` whether the sample lies on the route.
       lane_now: `(M,)` lane id at each mover's current sample.
       vlim_sq: `(M, W)` squared desired speed (speed limit x v0 factor).
-    Positions are gathered on demand (`coarse_xy`, `part(...).xy_of`).
+    Positions are gathered on demand (`coarse_xy`, `part(...).xy_at`).
     """
 
     def __init__(self, table: RouteTable, rows: np.ndarray, k0: np.ndarray):
@@ -288,10 +292,14 @@ class Windows:
         self.valid = idx < ln[:, None]
         self.idx = np.minimum(idx, ln[:, None] - 1)
         self.vlim_sq = table.vlim_sq[rows[:, None], self.idx]
+        self._coarse = None
 
-    def coarse_xy(self, every: int) -> np.ndarray:
-        """`(M, ceil(W / every), 2)` positions of every `every`-th sample."""
-        return self.table.xy[self.rows[:, None], self.idx[:, ::every]]
+    @property
+    def coarse_xy(self) -> np.ndarray:
+        """`(M, C, 2)` positions of every `COARSE`-th sample (gathered once)."""
+        if self._coarse is None:
+            self._coarse = self.table.xy[self.rows[:, None], self.idx[:, ::COARSE]]
+        return self._coarse
 
     def samples(self, r: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Route sample indices of window samples `w` (any shape) of movers `r`."""
@@ -309,10 +317,11 @@ class _WindowsPart:
         self.table = whole.table
         self.rows, self.idx = whole.rows[lo:hi], whole.idx[lo:hi]
         self.valid = whole.valid[lo:hi]
+        self.coarse_xy = whole.coarse_xy[lo:hi]
 
-    def xy_of(self, sel: np.ndarray) -> np.ndarray:
-        """`(len(sel), W, 2)` positions of the windows of movers `sel`."""
-        return self.table.xy[self.rows[sel][:, None], self.idx[sel]]
+    def xy_at(self, r: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """`(K, 2)` positions of window samples `w` of movers `r` (both `(K,)`)."""
+        return self.table.xy[self.rows[r], self.idx[r, w]]
 
 
 class Sim:
@@ -760,26 +769,27 @@ class Sim:
         if path.zone is None or W is None or len(mv) == 0:
             return True
         c, ax, hl, hw = path.zone
-        hw_i = size[mv, 1][:, None] / 2
-        # Only movers whose look-ahead (within `WIN_REACH` of its first sample)
-        # can touch the zone are tested; 2 m of slack covers rounding.
-        first = W.table.xy[W.rows, W.idx[:, 0]]
-        bound = WIN_REACH + hl + hw + hw_i[:, 0] + 2.0
-        cand = np.nonzero(np.hypot(first[:, 0] - c[0], first[:, 1] - c[1]) < bound)[0]
-        if len(cand):
-            rel = W.xy_of(cand) - c
+        hw_i = size[mv, 1] / 2
+        # Only samples that can lie in the zone are tested: a sample is within
+        # `ANCHOR_REACH` of its anchor coarse sample, so the anchor is within
+        # that of the zone's bounding circle (1 m of slack covers rounding).
+        cw = W.coarse_xy
+        dc = np.hypot(cw[..., 0] - c[0], cw[..., 1] - c[1])  # (M, C)
+        bound = hl + hw + hw_i + 1.0 + ANCHOR_REACH + 1.0
+        maybe = (dc < bound[:, None])[:, _ANCHOR] & W.valid  # (M, W)
+        rm, jm = np.nonzero(maybe)
+        if len(rm):
+            rel = W.xy_at(rm, jm) - c
             u = rel @ ax
             w = rel @ np.array([-ax[1], ax[0]])
-            inside = (
-                (np.abs(u) < hl + 0.5)
-                & (np.abs(w) < hw + hw_i[cand] + 0.5)
-                & W.valid[cand]
-            )
+            hit = (np.abs(u) < hl + 0.5) & (np.abs(w) < hw + hw_i[rm] + 0.5)
+            inside = np.zeros(maybe.shape, bool)
+            inside[rm[hit], jm[hit]] = True
             has = inside.any(axis=1)
             k = np.argmax(inside, axis=1)
-            for r_c in np.nonzero(has)[0]:
-                i = mv[cand[r_c]]
-                d = k[r_c] * STRIDE * DS - size[i, 0] / 2
+            for r_i in np.nonzero(has)[0]:
+                i = mv[r_i]
+                d = k[r_i] * STRIDE * DS - size[i, 0] / 2
                 v = self.v[i]
                 if d < v * v / (2 * 2.0) + 8.0 + v:
                     return False
@@ -940,9 +950,9 @@ def _leaders(table, mv, ob, pose, size, kinds, margin, lane_now, W, gap_lead, v_
     ped_o = has & (kinds[ob] == PED)
     cj_o = pose[ob, :2]  # (M, K, 2)
     # Coarse filter: is the object near the coarse look-ahead polyline at all?
-    coarse = slice(0, WIN, 6)
+    coarse = slice(0, WIN, COARSE)
     reach = 0.5 * np.hypot(size[ob, 0], size[ob, 1]) + (size[mv, 1] / 2)[:, None] + 6.5
-    cw_xy = W.coarse_xy(6)
+    cw_xy = W.coarse_xy
     cw_x, cw_y = cw_xy[..., 0], cw_xy[..., 1]
     cw_valid = W.valid[:, coarse]
     # Exact pre-filter: an object is near only inside the bounding box of the
@@ -1000,7 +1010,7 @@ def _leaders(table, mv, ob, pose, size, kinds, margin, lane_now, W, gap_lead, v_
     c = np.concatenate([cj_o[pi, po], cjp_o[pi[on_ped], po[on_ped]]])
     kk = np.concatenate([kk0[pi, po], kk1[pi[on_ped], po[on_ped]]])
     pq = pi[q]
-    widx = np.minimum(np.maximum(kk[:, None] * 6 + local[None], 0), WIN - 1)
+    widx = np.minimum(np.maximum(kk[:, None] * COARSE + local[None], 0), WIN - 1)
     rows = W.rows[pq]
     rel = c[:, None, :] - table.xy[rows[:, None], W.samples(pq[:, None], widx)]
     d2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]
