@@ -17,7 +17,8 @@ feature building, and the sample-store writer end to end. Wall times depend
 on the load of the machine, which is printed (before and after).
 
 Usage: python bench/bench_synthetic.py [--ref /path/to/checkout] [--rounds 3]
-         [--episodes 6] [--windows 8] [--stride 10] [--full ...]
+         [--episodes 6] [--batch-episodes N] [--windows 8] [--stride 10]
+         [--cores 2] [--full ...]
 """
 
 from __future__ import annotations
@@ -41,7 +42,9 @@ def main():
     ap.add_argument("--ref", default=None, help="reference checkout to compare")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--episodes", type=int, default=6, help="episodes per round")
-    ap.add_argument("--batch-episodes", type=int, default=8)
+    ap.add_argument(
+        "--batch-episodes", type=int, default=None, help="default: --episodes"
+    )
     ap.add_argument("--first-episode", type=int, default=5000)
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
@@ -56,6 +59,8 @@ def main():
     ap.add_argument("--config", default="cpu", help="feature config of the store")
     ap.add_argument("--target", type=int, default=200_000)
     args = ap.parse_args()
+    if args.batch_episodes is None:
+        args.batch_episodes = args.episodes
     if args.child:
         print(json.dumps(_child(args)))
         return
