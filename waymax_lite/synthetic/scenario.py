@@ -268,10 +268,17 @@ def _populate(net, rng, sim: traffic.Sim, cfg: SyntheticConfig):
     return sdc, movement, side is not None
 
 
-def _spawn_sources(net, rng, sim: traffic.Sim, rate):
-    for ln in net.lanes:
-        if ln.junction or ln.predecessors or ln.kind == roads.LANE_BIKE:
-            continue
+def _source_lanes(net) -> list:
+    """The lanes that new traffic enters the map on."""
+    return [
+        ln
+        for ln in net.lanes
+        if not (ln.junction or ln.predecessors or ln.kind == roads.LANE_BIKE)
+    ]
+
+
+def _spawn_sources(net, rng, sim: traffic.Sim, rate, sources=None):
+    for ln in _source_lanes(net) if sources is None else sources:
         if rng.random() > rate * traffic.DT:
             continue
         start = ln.xy[0]
@@ -332,21 +339,20 @@ def _sat_overlap(ca, cb):
 def overlap_pairs(x, y, yaw, length, width, valid):
     """All overlapping (object, object) pairs over time: `(K, 3)` rows (t, i, j)."""
     n, T = x.shape
-    corners = _corners(x, y, yaw, length[:, None], width[:, None])  # (n, T, 4, 2)
     rad = 0.5 * np.hypot(length, width)
     ii, jj = np.triu_indices(n, 1)
-    out = []
-    for t in range(T):
-        v = valid[:, t]
-        d = np.hypot(x[ii, t] - x[jj, t], y[ii, t] - y[jj, t])
-        m = v[ii] & v[jj] & (d < rad[ii] + rad[jj])
-        if not m.any():
-            continue
-        a, b = ii[m], jj[m]
-        hit = _sat_overlap(corners[a, t], corners[b, t])
-        for p, q in zip(a[hit], b[hit], strict=False):
-            out.append((t, p, q))
-    return np.array(out, int).reshape(-1, 3)
+    # Broad phase over all (time, pair) at once; rows come out time-major with
+    # the pairs in `triu_indices` order, as a per-step loop would list them.
+    d = np.hypot(x[ii].T - x[jj].T, y[ii].T - y[jj].T)  # (T, pairs)
+    m = valid[ii].T & valid[jj].T & (d < rad[ii] + rad[jj])
+    t, k = np.nonzero(m)
+    if len(t) == 0:
+        return np.zeros((0, 3), int)
+    a, b = ii[k], jj[k]
+    ca = _corners(x[a, t], y[a, t], yaw[a, t], length[a], width[a])
+    cb = _corners(x[b, t], y[b, t], yaw[b, t], length[b], width[b])
+    hit = _sat_overlap(ca, cb)
+    return np.stack([t[hit], a[hit], b[hit]], -1).astype(int).reshape(-1, 3)
 
 
 def edge_signed_distance(q, edges):
@@ -474,32 +480,80 @@ def _choose_layout(rng, cfg):
 
 
 def _simulate(split, index, attempt, cfg, extra_steps=0):
-    # The layout is drawn from the attempt-0 stream so re-draws keep the layout mix.
-    layout = _choose_layout(splits.scenario_rng(split, index, 0), cfg)
-    rng = splits.scenario_rng(split, index, attempt)
-    if attempt == 0:
-        _choose_layout(rng, cfg)
-    net = roads.build_network(layout, rng)
-    t0 = -cfg.warmup_steps * traffic.DT
-    sim = traffic.Sim(net, rng, t0)
-    sdc, movement, lc = _populate(net, rng, sim, cfg)
-    rate = float(rng.uniform(0.05, 0.3))
-    sdc_lanes = []
+    return _simulate_many(split, [(index, attempt)], cfg, extra_steps)[0]
+
+
+def _simulate_many(split, jobs, cfg, extra_steps=0):
+    """The traffic of episodes `jobs = [(index, attempt), ...]`, stepped together.
+
+    Each episode is exactly what it would be alone (its own generator,
+    network and agents); batching only shares the array work of a step.
+    Returns one `(rng, net, sim, sdc, layout, movement, lc, sdc_lanes)` per job.
+    """
+    table = traffic.RouteTable(64 * len(jobs))
+    eps = []
+    for index, attempt in jobs:
+        # The layout is drawn from the attempt-0 stream so re-draws keep the
+        # layout mix.
+        layout = _choose_layout(splits.scenario_rng(split, index, 0), cfg)
+        rng = splits.scenario_rng(split, index, attempt)
+        if attempt == 0:
+            _choose_layout(rng, cfg)
+        net = roads.build_network(layout, rng)
+        t0 = -cfg.warmup_steps * traffic.DT
+        sim = traffic.Sim(net, rng, t0, table)
+        sdc, movement, lc = _populate(net, rng, sim, cfg)
+        rate = float(rng.uniform(0.05, 0.3))
+        eps.append((rng, net, sim, sdc, layout, movement, lc, [], rate))
+    sims = [ep[2] for ep in eps]
+    sources = [_source_lanes(ep[1]) for ep in eps]
     total = cfg.warmup_steps + NUM_T + extra_steps
     for k in range(total):
-        if k >= cfg.warmup_steps:
-            sim.record()
-            sdc_lanes.append(sim.lane_of(sdc) if sim.active[sdc] else -1)
+        for (rng, net, sim, sdc, *_, sdc_lanes, rate), src in zip(
+            eps, sources, strict=True
+        ):
+            if k >= cfg.warmup_steps:
+                sim.record()
+                sdc_lanes.append(sim.lane_of(sdc) if sim.active[sdc] else -1)
+            if k < total - 1:
+                _spawn_sources(net, rng, sim, rate, src)
         if k < total - 1:
-            _spawn_sources(net, rng, sim, rate)
-            sim.step()
-    return rng, net, sim, sdc, layout, movement, lc, sdc_lanes
+            traffic.step_all(sims)
+    return [ep[:-1] for ep in eps]
 
 
-def _log_arrays(sim, sdc, cfg, start=0):
+@dataclasses.dataclass
+class _EpisodeLogs:
+    """The logs of all recorded steps of an episode and their per-step checks.
+
+    A window's arrays are the columns `start : start + 91` (every check below
+    is per step or per pair of objects at one step, so a window's result is
+    the same as if computed from the window alone).
+
+    Attributes (n objects, T recorded steps):
+      x, y, yaw, vx, vy: `(n, T)`; valid `(n, T)` (within sensor range of the
+        SDC; the SDC where recorded).
+      size: `(n, 3)`; vehicle `(n,)`: non-SDC vehicles.
+      offroad: `(n, T)` a corner off the road (SDC and vehicles, valid steps).
+      overlaps: `(K, 3)` rows (t, i, j) of overlapping valid boxes.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    vx: np.ndarray
+    vy: np.ndarray
+    valid: np.ndarray
+    size: np.ndarray
+    vehicle: np.ndarray
+    offroad: np.ndarray
+    overlaps: np.ndarray
+
+
+def _episode_logs(sim, sdc, cfg, edges) -> _EpisodeLogs:
     n = len(sim.kind)
-    H = np.zeros((NUM_T, n, 6))
-    for t, fr in enumerate(sim.history[start : start + NUM_T]):
+    H = np.zeros((len(sim.history), n, 6))
+    for t, fr in enumerate(sim.history):
         H[t, : len(fr)] = fr
     H = H.transpose(1, 0, 2)  # (n, T, 6)
     x, y, yaw, vx, vy = (H[..., k] for k in range(5))
@@ -509,7 +563,17 @@ def _log_arrays(sim, sdc, cfg, start=0):
     d = np.hypot(x - x[sdc], y - y[sdc])
     valid &= d <= cfg.sensor_range
     valid[sdc] = H[sdc, :, 5] > 0.5
-    return x, y, yaw, vx, vy, valid, size
+    otype = np.array(sim.otype)
+    vehicle = (otype == traffic.VEHICLE) & (np.arange(n) != sdc)
+    checked = valid & (vehicle | (np.arange(n) == sdc))[:, None]
+    offroad = np.zeros_like(valid)
+    if len(edges[0]) and checked.any():
+        ii, tt = np.nonzero(checked)
+        c = _corners(x[ii, tt], y[ii, tt], yaw[ii, tt], size[ii, 0], size[ii, 1])
+        sd = edge_signed_distance(c.reshape(-1, 2), edges).reshape(-1, 4)
+        offroad[ii, tt] = (sd > 0).any(1)
+    overlaps = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
+    return _EpisodeLogs(x, y, yaw, vx, vy, valid, size, vehicle, offroad, overlaps)
 
 
 def _edge_arrays(rg):
@@ -526,15 +590,6 @@ def _edge_arrays(rg):
         rg["ids"][m],
         cKDTree(exy if len(exy) else np.zeros((1, 2))),
     )
-
-
-def _offroad_steps(x, y, yaw, size, valid, edges, i):
-    ts = np.nonzero(valid[i])[0]
-    if len(ts) == 0 or len(edges[0]) == 0:
-        return np.zeros(0, bool), ts
-    c = _corners(x[i, ts], y[i, ts], yaw[i, ts], size[i, 0], size[i, 1]).reshape(-1, 2)
-    sd = edge_signed_distance(c, edges).reshape(len(ts), 4)
-    return (sd > 0).any(1), ts
 
 
 def generate_flat(split: str, index: int, cfg: SyntheticConfig = SyntheticConfig()):
@@ -565,7 +620,6 @@ def generate_windows(
     Raises:
       GenerationError: when no attempt yields an accepted window.
     """
-    from waymax_lite import evaluation
 
     if num_windows < 1 or stride < 1:
         raise ValueError(
@@ -575,57 +629,129 @@ def generate_windows(
     last_err = None
     for attempt in range(cfg.max_attempts):
         sim_out = _simulate(split, index, attempt, cfg, extra_steps=extra)
-        out = []
-        for w in range(num_windows):
-            if num_windows == 1:
-                rng = sim_out[0]
-            else:  # each window its own stream: independent of the others
-                seed = splits.get_split(split).seed
-                rng = np.random.default_rng(
-                    np.random.SeedSequence([seed, int(index), attempt, 1000 + w])
-                )
-            res = _window(
-                split, index, cfg, sim_out, rng, w * stride, attempt, evaluation
-            )
-            if isinstance(res, str):
-                last_err = res
-                _FAILS[res] += 1
-                continue
-            res[1].window = w
-            out.append(res)
+        out, last_err = _episode_windows(
+            split, index, cfg, sim_out, attempt, num_windows, stride, last_err
+        )
         if out:
             return out
     raise GenerationError(f"scenario {index} of {split}: {last_err} in all attempts")
 
 
-def _window(split, index, cfg, sim_out, rng, start, attempt, evaluation):
-    """One accepted window `(flat, info)`, or the reason (str) it is rejected."""
+def generate_windows_batch(
+    split: str,
+    indices,
+    cfg: SyntheticConfig = SyntheticConfig(),
+    num_windows: int = 1,
+    stride: int = 30,
+) -> list:
+    """`generate_windows` for several episodes, simulated together (faster).
+
+    The episodes' traffic is stepped in lockstep so that the array work of a
+    step is shared; every episode (and each re-draw) is bit-identical to
+    `generate_windows(split, index, cfg, num_windows, stride)`.
+
+    Returns:
+      One list per index, in order: its `(flat, ScenarioInfo)` windows, or
+      `[]` where `generate_windows` raises `GenerationError`.
+    """
+    if num_windows < 1 or stride < 1:
+        raise ValueError(
+            f"need num_windows >= 1 and stride >= 1, got {num_windows}, {stride}"
+        )
+    indices = [int(i) for i in indices]
+    extra = (num_windows - 1) * stride
+    results = {i: [] for i in indices}
+    last_err = dict.fromkeys(indices)
+    pending = list(dict.fromkeys(indices))
+    for attempt in range(cfg.max_attempts):
+        if not pending:
+            break
+        sim_outs = _simulate_many(
+            split, [(i, attempt) for i in pending], cfg, extra_steps=extra
+        )
+        retry = []
+        for index, sim_out in zip(pending, sim_outs, strict=True):
+            out, last_err[index] = _episode_windows(
+                split,
+                index,
+                cfg,
+                sim_out,
+                attempt,
+                num_windows,
+                stride,
+                last_err[index],
+            )
+            if out:
+                results[index] = out
+            else:
+                retry.append(index)
+        pending = retry
+    return [results[i] for i in indices]
+
+
+def _episode_windows(
+    split, index, cfg, sim_out, attempt, num_windows, stride, last_err
+):
+    """The accepted windows of one simulated episode, and the last rejection."""
+    from waymax_lite import evaluation
+
+    # The roadgraph depends on the network only: built once per episode.
+    rg = build_roadgraph(sim_out[1], cfg.max_num_rg_points)
+    logs = _episode_logs(sim_out[2], sim_out[3], cfg, _edge_arrays(rg))
+    out = []
+    for w in range(num_windows):
+        if num_windows == 1:
+            rng = sim_out[0]
+        else:  # each window its own stream: independent of the others
+            seed = splits.get_split(split).seed
+            rng = np.random.default_rng(
+                np.random.SeedSequence([seed, int(index), attempt, 1000 + w])
+            )
+        res = _window(
+            split, index, cfg, sim_out, rg, logs, rng, w * stride, attempt, evaluation
+        )
+        if isinstance(res, str):
+            last_err = res
+            _FAILS[res] += 1
+            continue
+        res[1].window = w
+        out.append(res)
+    return out, last_err
+
+
+def _window(split, index, cfg, sim_out, rg, logs, rng, start, attempt, evaluation):
+    """One accepted window `(flat, info)`, or the reason (str) it is rejected.
+
+    `rg` is the episode's roadgraph (`build_roadgraph`; the window's flat gets
+    its own copy), `logs` its `_EpisodeLogs`.
+    """
     _, net, sim, sdc, layout, movement, lc, sdc_lanes = sim_out
-    x, y, yaw, vx, vy, valid, size = _log_arrays(sim, sdc, cfg, start)
+    steps = slice(start, start + NUM_T)
+    x, y, yaw, vx, vy, valid = (
+        a[:, steps].copy()
+        for a in (logs.x, logs.y, logs.yaw, logs.vx, logs.vy, logs.valid)
+    )
+    size = logs.size
     if not valid[sdc].all():
         return "sdc left the map"
-    rg = build_roadgraph(net, cfg.max_num_rg_points)
-    edges = _edge_arrays(rg)
-    off, _ = _offroad_steps(x, y, yaw, size, valid, edges, sdc)
-    if off.any():
+    rg = {k: v.copy() for k, v in rg.items()}
+    if logs.offroad[sdc, steps].any():
         return "sdc offroad"
     n = len(sim.kind)
-    otype = np.array(sim.otype)
     # vehicles offroad (raw rate) -> removed
-    veh = np.array([i != sdc and otype[i] == traffic.VEHICLE for i in range(n)])
-    m = valid & veh[:, None]
+    m = valid & logs.vehicle[:, None]
     raw_steps = int(m.sum())
     raw_off = dropped_off = 0
-    if raw_steps and len(edges[0]):
-        ii, tt = np.nonzero(m)
-        c = _corners(x[ii, tt], y[ii, tt], yaw[ii, tt], size[ii, 0], size[ii, 1])
-        sd = edge_signed_distance(c.reshape(-1, 2), edges).reshape(-1, 4)
-        off_steps = (sd > 0).any(1)
+    dropped = np.zeros(n, bool)
+    if raw_steps:
+        off_steps = logs.offroad[:, steps] & m
         raw_off = int(off_steps.sum())
-        bad = np.unique(ii[off_steps])
-        valid[bad] = False
-        dropped_off = len(bad)
-    pairs = overlap_pairs(x, y, yaw, size[:, 0], size[:, 1], valid)
+        dropped = off_steps.any(1)
+        valid[dropped] = False
+        dropped_off = int(dropped.sum())
+    t, i, j = logs.overlaps.T
+    in_window = (t >= start) & (t < start + NUM_T) & ~dropped[i] & ~dropped[j]
+    pairs = logs.overlaps[in_window] - np.array([start, 0, 0])
     if len(pairs) and (pairs[:, 1:] == sdc).any() and attempt < cfg.max_attempts - 1:
         return "sdc overlap"
     dropped_ov = 0

@@ -9,11 +9,20 @@ unsafe junction conflicts, lane ends. Lane changes are MOBIL-style (incentive
 with politeness, gap acceptance with a safe deceleration bound). Pedestrians
 walk along crosswalk / jaywalk / sidewalk paths and only step onto the road
 when every approaching vehicle can still stop comfortably.
+
+Several simulations can be stepped together (`step_all` over simulations that
+share a `RouteTable`): the array work of a step (look-ahead windows, leaders,
+desired speeds, poses) then runs once for all of them, while each agent's
+decisions stay sequential within its own simulation. The results are
+bit-identical to stepping each simulation alone; the scalar code keeps the
+operations (and Python vs numpy power / hypot calls) of the per-agent
+formulation, since those round differently.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -193,9 +202,10 @@ def sample_params(rng, kind, sdc=False):
 
 
 def idm(v, v0, gap, dv, p: Params, s0=None):
+    """IDM acceleration (scalars; the powers are libm `pow`, as for numpy scalars)."""
     s0 = p.s0 if s0 is None else s0
-    s_star = s0 + np.maximum(0.0, v * p.T + v * dv / (2 * np.sqrt(p.a * p.b)))
-    return p.a * (1 - (v / max(v0, 0.1)) ** 4 - (s_star / np.maximum(gap, 0.1)) ** 2)
+    s_star = s0 + max(0.0, v * p.T + v * dv / (2 * math.sqrt(p.a * p.b)))
+    return p.a * (1 - (v / max(v0, 0.1)) ** 4 - (s_star / max(gap, 0.1)) ** 2)
 
 
 def light_state(signal, group, t):
@@ -213,10 +223,117 @@ def light_state(signal, group, t):
     return 4
 
 
+# Every COARSE-th look-ahead sample is a coarse one; each sample's anchor is
+# the coarse sample nearest along the route (the last one past the end), at
+# most ANCHOR_REACH metres away (samples are `STRIDE * DS` apart along the
+# route, so no farther in a straight line).
+COARSE = 6
+_ANCHOR = np.minimum((np.arange(WIN) + COARSE // 2) // COARSE, (WIN - 1) // COARSE)
+ANCHOR_REACH = float(np.max(np.abs(np.arange(WIN) - COARSE * _ANCHOR))) * STRIDE * DS
+# v^2 gained by braking comfortably (1.3 m/s^2) over the look-ahead distance.
+_ANTICIPATION = 2 * 1.3 * (np.arange(WIN) * STRIDE * DS)
+
+
+class RouteTable:
+    """Route samples of the movers of one or more simulations, one row each.
+
+    Arrays (R rows, `MAX_ROUTE` samples): `xy (R, S, 2)`, heading `h (R, S)`,
+    lane id `lane (R, S)` (-1 past the end), squared desired speed `vlim_sq
+    (R, S)` and the number of samples `len (R,)`. Simulations stepped together
+    (`step_all`) share one table so that their look-ahead gathers are one.
+    """
+
+    def __init__(self, capacity: int = 64):
+        self.xy = np.zeros((capacity, MAX_ROUTE, 2))
+        self.h = np.zeros((capacity, MAX_ROUTE))
+        self.lane = np.full((capacity, MAX_ROUTE), -1)
+        self.vlim_sq = np.zeros((capacity, MAX_ROUTE))
+        self.len = np.zeros(capacity, int)
+        self.used = 0
+
+    def new_row(self) -> int:
+        if self.used == len(self.len):
+            grow = len(self.len)
+            self.xy = np.concatenate([self.xy, np.zeros((grow, MAX_ROUTE, 2))])
+            self.h = np.concatenate([self.h, np.zeros((grow, MAX_ROUTE))])
+            self.lane = np.concatenate([self.lane, np.full((grow, MAX_ROUTE), -1)])
+            self.vlim_sq = np.concatenate([self.vlim_sq, np.zeros((grow, MAX_ROUTE))])
+            self.len = np.concatenate([self.len, np.zeros(grow, int)])
+        self.used += 1
+        return self.used - 1
+
+    def store(self, row: int, r: Route, v0_factor: float) -> None:
+        m = len(r.xy)
+        self.xy[row, :m] = r.xy
+        self.h[row, :m] = r.heading
+        self.lane[row, :m] = r.lane_at
+        self.lane[row, m:] = -1
+        self.vlim_sq[row, :m] = (r.vlim * v0_factor) ** 2
+        self.len[row] = m
+
+
+class Windows:
+    """Look-ahead samples of movers: every `STRIDE`-th route sample, `WIN` of them.
+
+    Attributes (M movers, W = `WIN`):
+      rows: `(M,)` the movers' `RouteTable` rows.
+      idx: `(M, W)` route sample indices (clamped to the route's last sample).
+      valid: `(M, W)` whether the sample lies on the route.
+      lane_now: `(M,)` lane id at each mover's current sample.
+      vlim_sq: `(M, W)` squared desired speed (speed limit x v0 factor).
+    Positions are gathered on demand (`coarse_xy`, `part(...).xy_at`).
+    """
+
+    def __init__(self, table: RouteTable, rows: np.ndarray, k0: np.ndarray):
+        self.table, self.rows = table, rows
+        ln = table.len[rows]
+        self.lane_now = table.lane[rows, np.minimum(k0, ln - 1)]
+        idx = k0[:, None] + STRIDE * np.arange(WIN)[None]
+        self.valid = idx < ln[:, None]
+        self.idx = np.minimum(idx, ln[:, None] - 1)
+        self.vlim_sq = table.vlim_sq[rows[:, None], self.idx]
+        self._coarse = None
+
+    @property
+    def coarse_xy(self) -> np.ndarray:
+        """`(M, C, 2)` positions of every `COARSE`-th sample (gathered once)."""
+        if self._coarse is None:
+            self._coarse = self.table.xy[self.rows[:, None], self.idx[:, ::COARSE]]
+        return self._coarse
+
+    def samples(self, r: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Route sample indices of window samples `w` (any shape) of movers `r`."""
+        return self.idx[r, w]
+
+    def part(self, lo: int, hi: int) -> _WindowsPart:
+        """The windows of movers `lo:hi` (one simulation of a batch)."""
+        return _WindowsPart(self, lo, hi)
+
+
+class _WindowsPart:
+    """Windows of a contiguous range of movers (one simulation of a batch)."""
+
+    def __init__(self, whole: Windows, lo: int, hi: int):
+        self.table = whole.table
+        self.rows, self.idx = whole.rows[lo:hi], whole.idx[lo:hi]
+        self.valid = whole.valid[lo:hi]
+        self.coarse_xy = whole.coarse_xy[lo:hi]
+
+    def xy_at(self, r: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """`(K, 2)` positions of window samples `w` of movers `r` (both `(K,)`)."""
+        return self.table.xy[self.rows[r], self.idx[r, w]]
+
+
 class Sim:
     """The traffic simulation of one scenario."""
 
-    def __init__(self, net: roads.RoadNetwork, rng: np.random.Generator, t0: float):
+    def __init__(
+        self,
+        net: roads.RoadNetwork,
+        rng: np.random.Generator,
+        t0: float,
+        table: RouteTable | None = None,
+    ):
         self.net, self.rng, self.t = net, rng, t0
         self.lane_prio = {ln.id: ln.priority for ln in net.lanes}
         # Agent table (python lists; arrays rebuilt per step).
@@ -231,28 +348,18 @@ class Sim:
         self.acc = []
         self.history = []
         self.is_sdc = -1
-        cap = 64
-        self.R_xy = np.zeros((cap, MAX_ROUTE, 2))
-        self.R_h = np.zeros((cap, MAX_ROUTE))
-        self.R_lane = np.full((cap, MAX_ROUTE), -1)
-        self.R_vlim = np.zeros((cap, MAX_ROUTE))
-        self.R_len = np.zeros(cap, int)
+        self._ped_pose_cache = {}  # ped -> ((s, v), pose): waiting peds keep poses
+        self._peds = []  # pedestrian agents
+        self._kinds_arr = self._size_arr = np.zeros(0)
+        self._ped_xy = {}  # ped -> contiguous x, y of its path
+        self.table = RouteTable() if table is None else table
+        self.row = []  # agent -> RouteTable row (-1: no route)
+        self.margin = []  # agent -> lateral safety margin (0 without params)
 
     def _set_route(self, i, r):
-        if i >= len(self.R_len):
-            grow = len(self.R_len)
-            self.R_xy = np.concatenate([self.R_xy, np.zeros((grow, MAX_ROUTE, 2))])
-            self.R_h = np.concatenate([self.R_h, np.zeros((grow, MAX_ROUTE))])
-            self.R_lane = np.concatenate([self.R_lane, np.full((grow, MAX_ROUTE), -1)])
-            self.R_vlim = np.concatenate([self.R_vlim, np.zeros((grow, MAX_ROUTE))])
-            self.R_len = np.concatenate([self.R_len, np.zeros(grow, int)])
-        m = len(r.xy)
-        self.R_xy[i, :m] = r.xy
-        self.R_h[i, :m] = r.heading
-        self.R_lane[i, :m] = r.lane_at
-        self.R_lane[i, m:] = -1
-        self.R_vlim[i, :m] = r.vlim
-        self.R_len[i] = m
+        if self.row[i] < 0:
+            self.row[i] = self.table.new_row()
+        self.table.store(self.row[i], r, self.params[i].v0_factor)
         self.route[i] = r
 
     # -- agents ---------------------------------------------------------------
@@ -278,6 +385,8 @@ class Sim:
         self.lc_intent.append(None)
         self.left_scene.append(False)
         self.acc.append(0.0)
+        self.row.append(-1)
+        self.margin.append(params.margin if params is not None else 0.0)
         return len(self.kind) - 1
 
     def add_mover(self, route: Route, s, v, size, otype, params):
@@ -293,6 +402,11 @@ class Sim:
         h = roads.headings(path.xy)
         i = self._new(PED, PEDESTRIAN, size, None, None, None, s, 0.0)
         self.ped_path[i] = (path, h, roads.arclength(path.xy), speed, sidewalk)
+        self._ped_xy[i] = (
+            np.ascontiguousarray(path.xy[:, 0]),
+            np.ascontiguousarray(path.xy[:, 1]),
+        )
+        self._peds.append(i)
         self.ped_wait[i] = wait
         self.pose[i] = self._ped_pose(i, 0.0)
         return i
@@ -318,70 +432,17 @@ class Sim:
         yaw = h + (np.arctan2(dd, v) if v > 0.5 else 0.0)
         return (p[0], p[1], yaw, vel[0], vel[1])
 
-    def _poses(self, idx):
-        """Vectorised `_route_pose` for movers `idx` (writes `self.pose`)."""
-        if not idx:
-            return
-        ix = np.asarray(idx, int)
-        s = np.array([self.s[i] for i in idx])
-        f = np.minimum(s / DS, self.R_len[ix] - 1.001)
-        k = f.astype(int)
-        w = f - k
-        xy = self.R_xy[ix, k] * (1 - w)[:, None] + self.R_xy[ix, k + 1] * w[:, None]
-        h = np.where(w < 0.5, self.R_h[ix, k], self.R_h[ix, k + 1])
-        d = np.array([self.d[i] for i in idx])
-        dd = np.zeros(len(idx))
-        for n, i in enumerate(idx):
-            if self.lc[i] is not None:
-                te, dur, d0 = self.lc[i]
-                x = min(te / dur, 1.0)
-                d[n] = d0 * (1 - (10 * x**3 - 15 * x**4 + 6 * x**5))
-                dd[n] = -d0 * (30 * x**2 - 60 * x**3 + 30 * x**4) / dur
-                self.d[i] = d[n]
-        c, sn = np.cos(h), np.sin(h)
-        px = xy[:, 0] - d * sn
-        py = xy[:, 1] + d * c
-        v = np.array([self.v[i] for i in idx])
-        vx = v * c - dd * sn
-        vy = v * sn + dd * c
-        yaw = h + np.where(v > 0.5, np.arctan2(dd, np.maximum(v, 1e-9)), 0.0)
-        for n, i in enumerate(idx):
-            self.pose[i] = (px[n], py[n], yaw[n], vx[n], vy[n])
-
     def _ped_pose(self, i, v):
-        path, h, cum, _, _ = self.ped_path[i]
+        _, h, cum, _, _ = self.ped_path[i]
+        px, py = self._ped_xy[i]
         s = self.s[i]
-        x = np.interp(s, cum, path.xy[:, 0])
-        y = np.interp(s, cum, path.xy[:, 1])
+        x = np.interp(s, cum, px)
+        y = np.interp(s, cum, py)
         k = min(int(np.searchsorted(cum, s)), len(h) - 1)
         yaw = h[k]
         return (x, y, yaw, v * np.cos(yaw), v * np.sin(yaw))
 
     # -- one step -------------------------------------------------------------
-
-    def _arrays(self):
-        n = len(self.kind)
-        act = np.array(self.active)
-        pose = np.array([p if p is not None else (0, 0, 0, 0, 0) for p in self.pose])
-        size = np.array(self.size)
-        return n, act, pose, size
-
-    def _windows(self, movers):
-        """Look-ahead samples of movers: xy (M, W, 2), heading, lane, vlim, valid."""
-        mv = np.asarray(movers, int)
-        k0 = (np.array([self.s[i] for i in movers]) / DS).astype(int)
-        idx = k0[:, None] + STRIDE * np.arange(WIN)[None]
-        ln = self.R_len[mv][:, None]
-        valid = idx < ln
-        idx = np.minimum(idx, ln - 1)
-        rows = mv[:, None]
-        return (
-            self.R_xy[rows, idx],
-            self.R_h[rows, idx],
-            self.R_lane[rows, idx],
-            self.R_vlim[rows, idx],
-            valid,
-        )
 
     def lane_of(self, i):
         r = self.route[i]
@@ -389,127 +450,52 @@ class Sim:
         return int(r.lane_at[k])
 
     def step(self):
-        n, act, pose, size = self._arrays()
-        movers = [i for i in range(n) if act[i] and self.kind[i] == MOVER]
-        mv = np.array(movers, int)
-        obst = np.nonzero(act)[0]
-        self._lane_now = np.array(
-            [
-                self.lane_of(j) if (self.kind[j] == MOVER and act[j]) else -2
-                for j in range(n)
-            ]
+        step_all([self])
+
+    def _snapshot(self):
+        """Arrays of the agents at the start of a step (`_Snapshot`)."""
+        n = len(self.kind)
+        act = np.array(self.active)
+        pose = np.array([p if p is not None else (0, 0, 0, 0, 0) for p in self.pose])
+        if len(self._kinds_arr) != n:  # agents were added (they never change)
+            self._kinds_arr = np.array(self.kind)
+            self._size_arr = np.array(self.size)
+        kinds = self._kinds_arr
+        mv = np.nonzero(act & (kinds == MOVER))[0]
+        return _Snapshot(
+            n=n,
+            pose=pose,
+            size=self._size_arr,
+            kinds=kinds,
+            mv=mv,
+            movers=mv.tolist(),
+            obst=np.nonzero(act)[0],
         )
-        W = self._windows(movers) if movers else None
-        gap_lead = np.full(n, np.inf)
-        v_lead = np.zeros(n)
-        if movers and len(obst) > 1:
-            gap_lead, v_lead = self._leaders(mv, obst, pose, size, W, gap_lead, v_lead)
-        self._pedestrians(W, mv, pose, size)
-        acc = np.zeros(n)
-        if movers:
-            fac = np.array([self.params[i].v0_factor for i in movers])
-            dist = np.arange(WIN) * STRIDE * DS
-            vmax = np.sqrt((W[3] * fac[:, None]) ** 2 + 2 * 1.3 * dist[None])
-            self._v0 = np.maximum(np.min(np.where(W[4], vmax, np.inf), axis=1), 0.5)
+
+    def _agent_phase(self, snap, W, v0, gap_lead, v_lead):
+        """Pedestrians, accelerations, lane changes and integration of one step.
+
+        Sequential per agent (each may commit to a junction or change lanes
+        before the next one decides). `W` holds this simulation's movers'
+        windows, `v0` their desired speeds (list), `gap_lead` / `v_lead (n,)`.
+        """
+        self._pedestrians(W, snap.mv, snap.pose, snap.size)
+        movers = snap.movers
+        self._lights_now = {}  # light group -> state at this step's time
+        acc = np.zeros(snap.n)
+        self._v0 = v0
+        gap_l, v_l = gap_lead.tolist(), v_lead.tolist()
         for r_i, i in enumerate(movers):
-            acc[i] = self._accel(i, r_i, W, gap_lead[i], v_lead[i])
+            acc[i] = self._accel(i, r_i, W, gap_l[i], v_l[i])
+        acc_l = acc.tolist()
         for i in movers:
-            self.acc[i] = acc[i]
+            self.acc[i] = acc_l[i]
         step_no = int(round(self.t / DT))
         for i in movers:
             if (step_no + i) % 10 == 0:
                 self._mobil(i, acc, gap_lead, v_lead)
         for i in movers:
-            self._integrate(i, acc[i])
-        self._poses([i for i in movers if self.active[i]])
-        self.t += DT
-
-    def _leaders(self, mv, obst, pose, size, W, gap_lead, v_lead):
-        wxy, wh, wlane, _, wvalid = W
-        cx, cy = pose[:, 0], pose[:, 1]
-        pi = np.repeat(np.arange(len(mv)), len(obst))
-        pj = np.tile(obst, len(mv))
-        i_g = mv[pi]
-        keep = i_g != pj
-        dist = np.hypot(cx[pj] - cx[i_g], cy[pj] - cy[i_g])
-        keep &= dist < STRIDE * DS * WIN + 12.0
-        pi, pj, i_g = pi[keep], pj[keep], i_g[keep]
-        if len(pi) == 0:
-            return gap_lead, v_lead
-        kinds = np.array(self.kind)
-        ped = kinds[pj] == PED
-        cj = pose[pj, :2]
-        cjp = cj + 2.0 * pose[pj, 3:5] * ped[:, None]  # peds predicted 2 s ahead
-        # Coarse filter: is the object near the coarse look-ahead polyline at all?
-        coarse = slice(0, WIN, 6)
-        reach = 0.5 * np.hypot(size[pj, 0], size[pj, 1]) + size[i_g, 1] / 2 + 6.5
-        near = np.zeros(len(pi), bool)
-        kc = []
-        cw_xy, cw_valid = wxy[:, coarse], wvalid[:, coarse]
-        for c in (cj, cjp):
-            rel = c[:, None, :] - cw_xy[pi]
-            d2c = np.where(cw_valid[pi], np.einsum("pwk,pwk->pw", rel, rel), np.inf)
-            kk = np.argmin(d2c, 1)
-            near |= np.sqrt(d2c[np.arange(len(pi)), kk]) < reach
-            kc.append(kk)
-        sel = near
-        pi, pj, i_g, ped, cj, cjp = (
-            pi[sel],
-            pj[sel],
-            i_g[sel],
-            ped[sel],
-            cj[sel],
-            cjp[sel],
-        )
-        kc = [kk[sel] for kk in kc]
-        if len(pi) == 0:
-            return gap_lead, v_lead
-        local = np.arange(-6, 7)
-        best_gap = np.full(len(pi), np.inf)
-        best_v = np.zeros(len(pi))
-        lane_j = self._lane_now
-        walking = ped & (np.hypot(pose[pj, 3], pose[pj, 4]) > 0.2)
-        margin = np.array([self.params[i].margin for i in i_g]) + 0.9 * walking
-        dpsi_base = pose[pj, 2]
-        hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
-        vj_xy = pose[pj, 3:5]
-        for c, kk in list(zip((cj, cjp), kc, strict=False))[: (2 if ped.any() else 1)]:
-            widx = np.clip(kk[:, None] * 6 + local[None], 0, WIN - 1)  # (P, 13)
-            rel = c[:, None, :] - wxy[pi[:, None], widx]
-            d2 = np.einsum("pwk,pwk->pw", rel, rel)
-            d2 = np.where(wvalid[pi[:, None], widx], d2, np.inf)
-            kl = np.argmin(d2, axis=1)
-            ar = np.arange(len(pi))
-            k = widx[ar, kl]
-            rk = rel[ar, kl]
-            hk = wh[pi, k]
-            ct, st = np.cos(hk), np.sin(hk)
-            lon = rk[:, 0] * ct + rk[:, 1] * st
-            lat = rk[:, 1] * ct - rk[:, 0] * st
-            dpsi = dpsi_base - hk
-            ext_lat = np.abs(hl_j * np.sin(dpsi)) + np.abs(hw_j * np.cos(dpsi))
-            ext_lon = np.abs(hl_j * np.cos(dpsi)) + np.abs(hw_j * np.sin(dpsi))
-            blocking = np.abs(lat) < size[i_g, 1] / 2 + ext_lat + margin
-            blocking |= (wlane[pi, k] == lane_j[pj]) & (np.abs(lat) < 4.5)
-            s_ahead = k * STRIDE * DS + lon
-            ahead = (s_ahead > -0.2) & ~((k == WIN - 1) & (lon > 1.0))
-            gap = s_ahead - size[i_g, 0] / 2 - ext_lon
-            ok = blocking & ahead & (s_ahead + ext_lon > size[i_g, 0] / 2 - 0.5)
-            g = np.where(ok, gap, np.inf)
-            vj = vj_xy[:, 0] * ct + vj_xy[:, 1] * st
-            better = g < best_gap
-            best_gap = np.where(better, g, best_gap)
-            best_v = np.where(better, np.maximum(vj, 0.0) * (~ped), best_v)
-        order = np.lexsort((best_gap, i_g))
-        i_s, g_s, v_s = i_g[order], best_gap[order], best_v[order]
-        first = np.ones(len(i_s), bool)
-        first[1:] = i_s[1:] != i_s[:-1]
-        gap_lead[i_s[first]] = g_s[first]
-        v_lead[i_s[first]] = v_s[first]
-        return gap_lead, v_lead
-
-    def _front_dist(self, i, s_event):
-        return s_event - self.s[i] - self.size[i][0] / 2
+            self._integrate(i, acc_l[i])
 
     def _occupant(self, j, lane_id, s_conf):
         """Whether mover j is on `lane_id` before passing its conflict point."""
@@ -547,15 +533,16 @@ class Sim:
         v = self.v[i]
         r = self.route[i]
         # desired speed with anticipation of curves / lower limits ahead
-        v0 = float(self._v0[r_i])
+        v0 = self._v0[r_i]
         a_free = p.a * (1 - (v / v0) ** 4)
         a = max(a_free, -3.0)
-        if np.isfinite(gap):
+        if math.isfinite(gap):
             a = min(a, idm(v, v0, gap, v - vlead, p))
         # virtual stops
         blocked_at = None
+        s_i, hl_i = self.s[i], self.size[i][0] / 2
         for s_e, kind, pay in r.events:
-            d = self._front_dist(i, s_e)
+            d = s_e - s_i - hl_i  # distance of the front to the event
             if d < -0.5 or d > 90.0:
                 if d < -0.5 and kind == "conflict" and self.commit[i] == pay:
                     # release commitment once the rear has left the lane
@@ -565,7 +552,11 @@ class Sim:
                 continue
             stop = False
             if kind == "light":
-                st = light_state(self.net.signal, self.net.lights[pay]["group"], self.t)
+                group = self.net.lights[pay]["group"]
+                st = self._lights_now.get(group)
+                if st is None:
+                    st = light_state(self.net.signal, group, self.t)
+                    self._lights_now[group] = st
                 if self.go_light[i] == s_e:
                     stop = False
                 elif st == 6:
@@ -604,7 +595,7 @@ class Sim:
                 a = min(a, idm(v, v0, d - 0.5, v, p, s0=0.5))
                 if blocked_at is None:
                     blocked_at = s_e
-        return float(np.clip(a, -4.5 if i == self.is_sdc else -7.5, p.a))
+        return float(min(max(a, -4.5 if i == self.is_sdc else -7.5), p.a))
 
     def _integrate(self, i, a):
         v = self.v[i]
@@ -738,8 +729,11 @@ class Sim:
     # -- pedestrians ----------------------------------------------------------
 
     def _pedestrians(self, W, mv, pose, size):
-        for i in range(len(self.kind)):
-            if not self.active[i] or self.kind[i] != PED:
+        # Crossing checks of this step by zone: pedestrians waiting at the same
+        # crossing (either direction: only |u|, |w| matter) share the answer.
+        safe = {}
+        for i in self._peds:
+            if not self.active[i]:
                 continue
             path, h, cum, speed, sidewalk = self.ped_path[i]
             s = self.s[i]
@@ -751,30 +745,54 @@ class Sim:
             elif (
                 sidewalk
                 or s > path.start_s + 0.05
-                or self._ped_safe(path, W, mv, pose, size)
+                or self._ped_safe_shared(safe, path, W, mv, pose, size)
             ):
                 v = speed
             self.s[i] = min(s + v * DT, cum[-1])
-            self.pose[i] = self._ped_pose(i, v)
+            key = (self.s[i], v)
+            cached = self._ped_pose_cache.get(i)
+            if cached is None or cached[0] != key:
+                cached = (key, self._ped_pose(i, v))
+                self._ped_pose_cache[i] = cached
+            self.pose[i] = cached[1]
+
+    def _ped_safe_shared(self, safe, path, W, mv, pose, size):
+        if path.zone is None:
+            return True
+        c, _, hl, hw = path.zone
+        key = (id(c), hl, hw)
+        if key not in safe:
+            safe[key] = self._ped_safe(path, W, mv, pose, size)
+        return safe[key]
 
     def _ped_safe(self, path, W, mv, pose, size):
         if path.zone is None or W is None or len(mv) == 0:
             return True
         c, ax, hl, hw = path.zone
-        wxy, _, _, _, wvalid = W
-        rel = wxy - c
-        u = rel @ ax
-        w = rel @ np.array([-ax[1], ax[0]])
-        hw_i = size[mv, 1][:, None] / 2
-        inside = (np.abs(u) < hl + 0.5) & (np.abs(w) < hw + hw_i + 0.5) & wvalid
-        has = inside.any(axis=1)
-        k = np.argmax(inside, axis=1)
-        for r_i in np.nonzero(has)[0]:
-            i = mv[r_i]
-            d = k[r_i] * STRIDE * DS - size[i, 0] / 2
-            v = self.v[i]
-            if d < v * v / (2 * 2.0) + 8.0 + v:
-                return False
+        hw_i = size[mv, 1] / 2
+        # Only samples that can lie in the zone are tested: a sample is within
+        # `ANCHOR_REACH` of its anchor coarse sample, so the anchor is within
+        # that of the zone's bounding circle (1 m of slack covers rounding).
+        cw = W.coarse_xy
+        dc = np.hypot(cw[..., 0] - c[0], cw[..., 1] - c[1])  # (M, C)
+        bound = hl + hw + hw_i + 1.0 + ANCHOR_REACH + 1.0
+        maybe = (dc < bound[:, None])[:, _ANCHOR] & W.valid  # (M, W)
+        rm, jm = np.nonzero(maybe)
+        if len(rm):
+            rel = W.xy_at(rm, jm) - c
+            u = rel @ ax
+            w = rel @ np.array([-ax[1], ax[0]])
+            hit = (np.abs(u) < hl + 0.5) & (np.abs(w) < hw + hw_i[rm] + 0.5)
+            inside = np.zeros(maybe.shape, bool)
+            inside[rm[hit], jm[hit]] = True
+            has = inside.any(axis=1)
+            k = np.argmax(inside, axis=1)
+            for r_i in np.nonzero(has)[0]:
+                i = mv[r_i]
+                d = k[r_i] * STRIDE * DS - size[i, 0] / 2
+                v = self.v[i]
+                if d < v * v / (2 * 2.0) + 8.0 + v:
+                    return False
         # nobody standing on the zone either
         rel = pose[mv, :2] - c
         u = rel @ ax
@@ -788,8 +806,249 @@ class Sim:
     def record(self):
         n = len(self.kind)
         frame = np.zeros((n, 6))
-        for i in range(n):
-            if self.active[i] and self.pose[i] is not None:
-                frame[i, :5] = self.pose[i]
-                frame[i, 5] = 1.0
+        rec = [i for i in range(n) if self.active[i] and self.pose[i] is not None]
+        if rec:
+            frame[rec, :5] = [self.pose[i] for i in rec]
+            frame[rec, 5] = 1.0
         self.history.append(frame)
+
+
+# ----------------------------------------------------------------------------
+# One step of several simulations at once
+
+
+@dataclasses.dataclass
+class _Snapshot:
+    n: int
+    pose: np.ndarray  # (n, 5)
+    size: np.ndarray  # (n, 3)
+    kinds: np.ndarray  # (n,)
+    mv: np.ndarray  # active movers (M,)
+    movers: list
+    obst: np.ndarray  # active objects (O,)
+
+
+def step_all(sims: list) -> None:
+    """Advances the simulations `sims` by one step each.
+
+    The simulations share one `RouteTable`; their array work (look-ahead
+    windows, leaders, desired speeds, poses) runs batched, their per-agent
+    decisions one simulation after the other. Each simulation evolves exactly
+    as if stepped alone.
+    """
+    table = sims[0].table
+    snaps = [sim._snapshot() for sim in sims]
+    offsets = np.cumsum([0] + [sn.n for sn in snaps])
+    m_off = np.cumsum([0] + [len(sn.mv) for sn in snaps])
+    cat = (lambda xs: xs[0]) if len(sims) == 1 else np.concatenate
+    pose = cat([sn.pose for sn in snaps])
+    size = cat([sn.size for sn in snaps])
+    kinds = cat([sn.kinds for sn in snaps])
+    mv = cat([sn.mv + o for sn, o in zip(snaps, offsets, strict=False)])
+    n_all = int(offsets[-1])
+    W = None
+    lane_now = np.full(n_all, -2)
+    gap_lead = np.full(n_all, np.inf)
+    v_lead = np.zeros(n_all)
+    v0 = []
+    if len(mv):
+        rows = cat(
+            [np.array(sim.row)[sn.mv] for sim, sn in zip(sims, snaps, strict=False)]
+        )
+        s_mv = np.array(
+            [sim.s[i] for sim, sn in zip(sims, snaps, strict=False) for i in sn.movers]
+        )
+        W = Windows(table, rows, (s_mv / DS).astype(int))
+        lane_now[mv] = W.lane_now
+        # Each mover's candidate obstacles: the active objects of its own simulation.
+        o_max = max(len(sn.obst) for sn in snaps)
+        ob_sim = np.full((len(sims), o_max), -1)
+        for b, (sn, o) in enumerate(zip(snaps, offsets, strict=False)):
+            ob_sim[b, : len(sn.obst)] = sn.obst + o
+        sim_of_mover = np.repeat(np.arange(len(sims)), np.diff(m_off))
+        ob = ob_sim[sim_of_mover]
+        margin = cat([np.array(sim.margin) for sim in sims])
+        _leaders(
+            table, mv, ob, pose, size, kinds, margin, lane_now, W, gap_lead, v_lead
+        )
+        vmax = np.sqrt(W.vlim_sq + _ANTICIPATION[None])
+        v0 = np.maximum(np.min(np.where(W.valid, vmax, np.inf), axis=1), 0.5).tolist()
+    for b, (sim, sn) in enumerate(zip(sims, snaps, strict=False)):
+        lo, hi = int(offsets[b]), int(offsets[b + 1])
+        m_lo, m_hi = int(m_off[b]), int(m_off[b + 1])
+        sim._agent_phase(
+            sn,
+            None if W is None or m_lo == m_hi else W.part(m_lo, m_hi),
+            v0[m_lo:m_hi],
+            gap_lead[lo:hi],
+            v_lead[lo:hi],
+        )
+    _poses(
+        table,
+        [
+            (sim, [i for i in sn.movers if sim.active[i]])
+            for sim, sn in zip(sims, snaps, strict=False)
+        ],
+    )
+    for sim in sims:
+        sim.t += DT
+
+
+def _poses(table: RouteTable, groups: list) -> None:
+    """Poses of movers on their routes: `groups` = [(sim, [agent, ...])].
+
+    Writes each agent's `pose` (and its lateral offset `d` while changing lanes).
+    """
+    items = [(sim, i) for sim, idx in groups for i in idx]
+    if not items:
+        return
+    ix = np.array([sim.row[i] for sim, i in items])
+    s = np.array([sim.s[i] for sim, i in items])
+    f = np.minimum(s / DS, table.len[ix] - 1.001)
+    k = f.astype(int)
+    w = f - k
+    xy = table.xy[ix, k] * (1 - w)[:, None] + table.xy[ix, k + 1] * w[:, None]
+    h = np.where(w < 0.5, table.h[ix, k], table.h[ix, k + 1])
+    d = np.array([sim.d[i] for sim, i in items])
+    dd = np.zeros(len(items))
+    for n, (sim, i) in enumerate(items):
+        if sim.lc[i] is not None:
+            te, dur, d0 = sim.lc[i]
+            x = min(te / dur, 1.0)
+            d[n] = d0 * (1 - (10 * x**3 - 15 * x**4 + 6 * x**5))
+            dd[n] = -d0 * (30 * x**2 - 60 * x**3 + 30 * x**4) / dur
+            sim.d[i] = d[n]
+    c, sn = np.cos(h), np.sin(h)
+    px = xy[:, 0] - d * sn
+    py = xy[:, 1] + d * c
+    v = np.array([sim.v[i] for sim, i in items])
+    vx = v * c - dd * sn
+    vy = v * sn + dd * c
+    yaw = h + np.where(v > 0.5, np.arctan2(dd, np.maximum(v, 1e-9)), 0.0)
+    poses = zip(
+        px.tolist(), py.tolist(), yaw.tolist(), vx.tolist(), vy.tolist(), strict=True
+    )
+    for (sim, i), p in zip(items, poses, strict=True):
+        sim.pose[i] = p
+
+
+def _leaders(table, mv, ob, pose, size, kinds, margin, lane_now, W, gap_lead, v_lead):
+    """Gap to (and speed of) the nearest blocking object ahead of each mover.
+
+    `mv (M,)` movers; `ob (M, K)` each mover's candidate objects (-1: none),
+    in agent order; `pose (n, 5)`, `size (n, 3)`, `kinds`, `margin`, `lane_now
+    (n,)` per agent; `W` the movers' windows. Writes `gap_lead` / `v_lead (n,)`
+    at the movers that have a leader. Pairs are listed mover-major in object
+    order, the order ties are broken in.
+    """
+    cx, cy = pose[:, 0], pose[:, 1]
+    has = ob >= 0
+    dist = np.hypot(cx[ob] - cx[mv][:, None], cy[ob] - cy[mv][:, None])
+    keep = has & (mv[:, None] != ob) & (dist < STRIDE * DS * WIN + 12.0)
+    if not keep.any():
+        return
+    ped_o = has & (kinds[ob] == PED)
+    cj_o = pose[ob, :2]  # (M, K, 2)
+    # Coarse filter: is the object near the coarse look-ahead polyline at all?
+    coarse = slice(0, WIN, COARSE)
+    reach = 0.5 * np.hypot(size[ob, 0], size[ob, 1]) + (size[mv, 1] / 2)[:, None] + 6.5
+    cw_xy = W.coarse_xy
+    cw_x, cw_y = cw_xy[..., 0], cw_xy[..., 1]
+    cw_valid = W.valid[:, coarse]
+    # Exact pre-filter: an object is near only inside the bounding box of the
+    # valid coarse samples grown by its reach (1 m of slack covers rounding).
+    grow = reach + 1.0
+    lo_x = np.where(cw_valid, cw_x, np.inf).min(1)[:, None] - grow
+    hi_x = np.where(cw_valid, cw_x, -np.inf).max(1)[:, None] + grow
+    lo_y = np.where(cw_valid, cw_y, np.inf).min(1)[:, None] - grow
+    hi_y = np.where(cw_valid, cw_y, -np.inf).max(1)[:, None] + grow
+
+    def in_box(c):  # c (M, K, 2) -> (M, K)
+        cx_, cy_ = c[..., 0], c[..., 1]
+        return (cx_ > lo_x) & (cx_ < hi_x) & (cy_ > lo_y) & (cy_ < hi_y)
+
+    def nearest_coarse(c, pm, pk):  # pairs (pm, pk) at c (P, 2) -> argmin, near
+        rx = c[:, None, 0] - cw_x[pm]
+        ry = c[:, None, 1] - cw_y[pm]
+        d2 = np.where(cw_valid[pm], rx * rx + ry * ry, np.inf)
+        return np.argmin(d2, 1), np.sqrt(np.min(d2, 1)) < reach[pm, pk]
+
+    cjp_o = cj_o
+    cand = keep & in_box(cj_o)
+    if ped_o.any():  # pedestrians are also checked 2 s ahead
+        cjp_o = cj_o.copy()
+        cjp_o[ped_o] = cj_o[ped_o] + 2.0 * pose[ob[ped_o], 3:5]
+        cand |= keep & ped_o & in_box(cjp_o)
+    # Every pair that can be selected has both of its nearest coarse samples.
+    kk0 = np.zeros(keep.shape, int)
+    near = np.zeros(keep.shape, bool)
+    pm, pk = np.nonzero(cand)
+    kk0[pm, pk], near[pm, pk] = nearest_coarse(cj_o[pm, pk], pm, pk)
+    kk1 = kk0
+    pm, pk = np.nonzero(cand & ped_o)
+    if len(pm):
+        kk1 = kk0.copy()
+        kk1[pm, pk], near_p = nearest_coarse(cjp_o[pm, pk], pm, pk)
+        near[pm, pk] |= near_p
+    pi, po = np.nonzero(keep & near)
+    if len(pi) == 0:
+        return
+    pj = ob[pi, po]
+    i_g = mv[pi]
+    ped = ped_o[pi, po]
+    local = np.arange(-6, 7)
+    walking = ped & (np.hypot(pose[pj, 3], pose[pj, 4]) > 0.2)
+    margin = margin[i_g] + 0.9 * walking
+    dpsi_base = pose[pj, 2]
+    hl_j, hw_j = size[pj, 0] / 2, size[pj, 1] / 2
+    hl_i, hw_i = size[i_g, 0] / 2, size[i_g, 1] / 2
+    vj_xy = pose[pj, 3:5]
+    # One row per pair, then the pedestrian pairs again at their predicted
+    # positions (a second candidate, taken where its gap is smaller).
+    on_ped = np.nonzero(ped)[0]
+    q = np.concatenate([np.arange(len(pi)), on_ped])
+    c = np.concatenate([cj_o[pi, po], cjp_o[pi[on_ped], po[on_ped]]])
+    kk = np.concatenate([kk0[pi, po], kk1[pi[on_ped], po[on_ped]]])
+    pq = pi[q]
+    widx = np.minimum(np.maximum(kk[:, None] * COARSE + local[None], 0), WIN - 1)
+    rows = W.rows[pq]
+    rel = c[:, None, :] - table.xy[rows[:, None], W.samples(pq[:, None], widx)]
+    d2 = rel[..., 0] * rel[..., 0] + rel[..., 1] * rel[..., 1]
+    d2 = np.where(W.valid[pq[:, None], widx], d2, np.inf)
+    kl = np.argmin(d2, axis=1)
+    ar = np.arange(len(q))
+    k = widx[ar, kl]
+    rk = rel[ar, kl]
+    k_route = W.samples(pq, k)
+    hk = table.h[rows, k_route]
+    ct, st = np.cos(hk), np.sin(hk)
+    lon = rk[:, 0] * ct + rk[:, 1] * st
+    lat = rk[:, 1] * ct - rk[:, 0] * st
+    dpsi = dpsi_base[q] - hk
+    sin_d, cos_d = np.sin(dpsi), np.cos(dpsi)
+    ext_lat = np.abs(hl_j[q] * sin_d) + np.abs(hw_j[q] * cos_d)
+    ext_lon = np.abs(hl_j[q] * cos_d) + np.abs(hw_j[q] * sin_d)
+    blocking = np.abs(lat) < hw_i[q] + ext_lat + margin[q]
+    lane_k = table.lane[rows, k_route]
+    blocking |= (lane_k == lane_now[pj[q]]) & (np.abs(lat) < 4.5)
+    s_ahead = k * STRIDE * DS + lon
+    ahead = (s_ahead > -0.2) & ~((k == WIN - 1) & (lon > 1.0))
+    gap = s_ahead - hl_i[q] - ext_lon
+    ok = blocking & ahead & (s_ahead + ext_lon > hl_i[q] - 0.5)
+    g = np.where(ok, gap, np.inf)
+    vj = vj_xy[q, 0] * ct + vj_xy[q, 1] * st
+    v_ok = np.maximum(vj, 0.0) * (~ped[q])
+    n_p = len(pi)
+    best_gap = g[:n_p]
+    best_v = np.where(best_gap < np.inf, v_ok[:n_p], 0.0)
+    if len(on_ped):
+        g2, old = g[n_p:], best_gap[on_ped]
+        better = g2 < old
+        best_gap[on_ped] = np.where(better, g2, old)
+        best_v[on_ped] = np.where(better, v_ok[n_p:], best_v[on_ped])
+    order = np.lexsort((best_gap, i_g))
+    i_s, g_s, v_s = i_g[order], best_gap[order], best_v[order]
+    first = np.ones(len(i_s), bool)
+    first[1:] = i_s[1:] != i_s[:-1]
+    gap_lead[i_s[first]] = g_s[first]
+    v_lead[i_s[first]] = v_s[first]
