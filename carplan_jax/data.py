@@ -608,6 +608,7 @@ def _shard_count(root: str, k: int) -> int | None:
 
 
 _WORKER_BUILDERS: dict[Any, SampleBuilder] = {}
+_EPISODES_IN_LOCKSTEP = 16
 
 
 def _write_shard(job: tuple) -> tuple[int, int]:
@@ -621,12 +622,14 @@ def _write_shard(job: tuple) -> tuple[int, int]:
         builder = SampleBuilder(feature_config, fixed_chunk=True)
         _WORKER_BUILDERS[feature_config] = builder
     flats = []
-    for i in range(lo, hi):
-        try:
-            res = synthetic.generate_windows(TRAIN_SPLIT, i, cfg, windows, stride)
-        except synthetic.GenerationError:
-            continue
-        flats.extend(f for f, _ in res)
+    # Episodes simulated in lockstep, a few at a time (the same windows as one
+    # by one; a rejected episode gives none).
+    for start in range(lo, hi, _EPISODES_IN_LOCKSTEP):
+        batch = range(start, min(start + _EPISODES_IN_LOCKSTEP, hi))
+        for res in synthetic.generate_windows_batch(
+            TRAIN_SPLIT, batch, cfg, windows, stride
+        ):
+            flats.extend(f for f, _ in res)
     if not flats:
         raise DataError(f"shard {k}: the generator rejected every scene {lo}..{hi}")
     samples = builder([synthetic.state_from_flat(f) for f in flats])
