@@ -22,6 +22,8 @@ its fallback head. `features.build_features` crops and resamples these per step.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 
@@ -57,88 +59,189 @@ def _project(xy: np.ndarray, p: np.ndarray) -> tuple[float, float, float]:
     return float(d[i]), float(arc[i] + u[i] * np.sqrt(ll[i])), head
 
 
-def _lanes(rg, include_bike: bool) -> list[tuple[int, np.ndarray]]:
+@dataclasses.dataclass(frozen=True)
+class _LaneSet:
+    """Lane-centre polylines, concatenated (lane l = `first[l]` .. + `count[l]`).
+
+    Attributes:
+      xy: `(N, 2)` float64 points of all lanes, lane after lane.
+      first: `(L,)` index of each lane's first point.
+      count: `(L,)` points per lane (>= 2).
+      arc: `(N,)` arc length of each point along its own lane.
+    """
+
+    xy: np.ndarray
+    first: np.ndarray
+    count: np.ndarray
+    arc: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.count)
+
+    def points(self, lane: int) -> np.ndarray:
+        """`(count, 2)` points of one lane."""
+        return self.xy[self.first[lane] : self.first[lane] + self.count[lane]]
+
+    def lane_arc(self, lane: int) -> np.ndarray:
+        """`(count,)` arc length along one lane."""
+        return self.arc[self.first[lane] : self.first[lane] + self.count[lane]]
+
+    @property
+    def last(self) -> np.ndarray:
+        """`(L,)` index of each lane's last point."""
+        return self.first + self.count - 1
+
+    @property
+    def length(self) -> np.ndarray:
+        """`(L,)` total arc length."""
+        return self.arc[self.last]
+
+
+def _runs_arc(seg: np.ndarray, first: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """`(N,)` per-run cumulative sums of `seg` (`seg[k]` joins points k, k+1).
+
+    Summed sequentially within each run, as `np.cumsum` of that run alone does
+    (a global cumsum minus offsets would round differently).
+    """
+    n = int(count.sum())
+    run = np.repeat(np.arange(len(count)), count)
+    pos = np.arange(n) - first[run]
+    padded = np.zeros((len(count), int(count.max())))
+    inner = pos > 0
+    padded[run[inner], pos[inner]] = seg[np.flatnonzero(inner) - 1]
+    return np.cumsum(padded, 1)[run, pos]
+
+
+def _lanes(rg, include_bike: bool) -> _LaneSet | None:
+    """Runs of contiguous equal-id lane-centre samples longer than 0.5 m."""
     lane_types = (1, 2, 3) if include_bike else (1, 2)
     ok = rg["valid"] & np.isin(rg["types"], lane_types)
-    lanes = []
     idx = np.flatnonzero(ok)
     if idx.size == 0:
-        return lanes
+        return None
     ids = rg["ids"][idx]
     # Break runs where the id changes or the index is not contiguous.
     brk = np.flatnonzero((np.diff(ids) != 0) | (np.diff(idx) != 1)) + 1
-    for run in np.split(np.arange(idx.size), brk):
-        pts = np.stack([rg["x"][idx[run]], rg["y"][idx[run]]], -1).astype(np.float64)
-        if len(pts) >= 2 and _arc(pts)[-1] > 0.5:
-            lanes.append((int(ids[run[0]]), pts))
-    return lanes
+    first = np.concatenate([[0], brk])
+    count = np.diff(np.concatenate([first, [idx.size]]))
+    xy = np.stack([rg["x"][idx], rg["y"][idx]], -1).astype(np.float64)
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=-1)
+    arc = _runs_arc(seg, first, count)
+    keep = (count >= 2) & (arc[first + count - 1] > 0.5)
+    if not keep.any():
+        return None
+    keep_pt = np.repeat(keep, count)
+    count = count[keep]
+    return _LaneSet(
+        xy=xy[keep_pt],
+        first=np.concatenate([[0], np.cumsum(count)[:-1]]),
+        count=count,
+        arc=arc[keep_pt],
+    )
 
 
 def _successors(
-    lanes, tol: float, max_turn: float, bridge_tol: float
-) -> list[list[int]]:
-    if not lanes:
-        return []
-    first = np.stack([p[0] for _, p in lanes])
-    last = np.stack([p[-1] for _, p in lanes])
-    h_start = np.array([np.arctan2(*(p[1] - p[0])[::-1]) for _, p in lanes])
-    h_end = np.array([np.arctan2(*(p[-1] - p[-2])[::-1]) for _, p in lanes])
-    dist = np.linalg.norm(last[:, None] - first[None], axis=-1)
-    turn = np.abs(_wrap(h_start[None] - h_end[:, None]))
-    conn = (dist < tol) & (turn < max_turn)
-    np.fill_diagonal(conn, False)
+    lanes: _LaneSet, tol: float, max_turn: float, bridge_tol: float
+) -> list[np.ndarray]:
+    """Successor lanes of every lane (ascending indices), see the module doc."""
+    xy, first_i, last_i = lanes.xy, lanes.first, lanes.last
+    first, last = xy[first_i], xy[last_i]
+    d_start = xy[first_i + 1] - first
+    d_end = last - xy[last_i - 1]
+    h_start = np.arctan2(d_start[:, 1], d_start[:, 0])
+    h_end = np.arctan2(d_end[:, 1], d_end[:, 0])
+    gap_x = last[:, 0, None] - first[None, :, 0]
+    gap_y = last[:, 1, None] - first[None, :, 1]
+    dist = np.sqrt(gap_x * gap_x + gap_y * gap_y)  # = np.linalg.norm, bit for bit
+    # Only lane pairs within reach can connect: the rest of the (L, L) grid is
+    # never needed.
+    near = dist < max(tol, bridge_tol)
+    np.fill_diagonal(near, False)
+    row, col = np.nonzero(near)
+    dist = dist[row, col]
+    turn_ok = np.abs(_wrap(h_start[col] - h_end[row])) < max_turn
+    conn = (dist < tol) & turn_ok
     # Dead ends may bridge a gap (WOMD lanes are often cut near crosswalks) to a
     # lane starting ahead within `bridge_tol` with a compatible heading.
-    end_dir = np.stack([np.cos(h_end), np.sin(h_end)], -1)
-    ahead = np.einsum("ijd,id->ij", first[None] - last[:, None], end_dir) > 0
-    bridge = (dist < bridge_tol) & (turn < max_turn) & ahead
-    np.fill_diagonal(bridge, False)
-    dead = ~conn.any(1)
-    conn[dead] = bridge[dead]
-    return [list(np.flatnonzero(row)) for row in conn]
+    has_conn = np.zeros(len(lanes), bool)
+    has_conn[row[conn]] = True
+    dead = ~has_conn[row]
+    if dead.any():
+        end_dir = np.stack([np.cos(h_end), np.sin(h_end)], -1)
+        gap = first[col[dead]] - last[row[dead]]
+        ahead = np.einsum("kd,kd->k", gap, end_dir[row[dead]]) > 0
+        conn[dead] = (dist[dead] < bridge_tol) & turn_ok[dead] & ahead
+    row, col = row[conn], col[conn]
+    return np.split(col, np.searchsorted(row, np.arange(1, len(lanes))))
+
+
+def _project_lanes(
+    lanes: _LaneSet, p: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`_project` of point `p` on every lane at once.
+
+    Returns:
+      `(L,)` distance, arc length and segment heading of each lane's projection.
+    """
+    xy = lanes.xy
+    a, b = xy[:-1], xy[1:]
+    ab = b - a
+    ll = np.maximum(np.sum(ab**2, -1), 1e-12)
+    u = np.clip(np.sum((p - a) * ab, -1) / ll, 0.0, 1.0)
+    proj = a + u[:, None] * ab
+    d = np.linalg.norm(proj - p, axis=-1)
+    # Segment k joins points k and k + 1: the one after each lane's last point
+    # joins two lanes.
+    d = np.append(d, np.inf)
+    d[lanes.last] = np.inf
+    best = np.minimum.reduceat(d, lanes.first)
+    lane_of = np.repeat(np.arange(len(lanes)), lanes.count)
+    hits = np.flatnonzero(d == best[lane_of])
+    _, at = np.unique(lane_of[hits], return_index=True)
+    i = hits[at]  # each lane's first nearest segment, as np.argmin picks
+    head = np.arctan2(ab[i, 1], ab[i, 0])
+    s = lanes.arc[i] + u[i] * np.sqrt(ll[i])
+    return d[i], s, head
 
 
 def _lane_graph_paths(
     rg, av_xy: np.ndarray, av_yaw: float, cfg: FeatureConfig
 ) -> list[np.ndarray]:
     lanes = _lanes(rg, cfg.include_bike_lanes)
-    if not lanes:
+    if lanes is None:
         return []
     succ = _successors(
         lanes, cfg.lane_connect_tol, cfg.lane_connect_heading, cfg.lane_bridge_tol
     )
-    proj = [_project(p, av_xy) for _, p in lanes]
+    dist, s_av_all, head_all = _project_lanes(lanes, av_xy)
+    heading_ok = np.abs(_wrap(head_all - av_yaw)) < cfg.lane_start_heading
     starts = []
     for radius in (cfg.lane_start_radius, 2 * cfg.lane_start_radius):
-        starts = [
-            i
-            for i, (d, _, h) in enumerate(proj)
-            if d <= radius and abs(_wrap(h - av_yaw)) < cfg.lane_start_heading
-        ]
+        starts = [int(i) for i in np.flatnonzero((dist <= radius) & heading_ok)]
         if starts:
             break
     start_set = set(starts)
-    starts = [
-        i for i in starts if not any(i in succ[j] for j in start_set if j != i)
-    ] or starts
+    succeeds_a_start = {int(j) for i in start_set for j in succ[i] if j != i}
+    starts = [i for i in starts if i not in succeeds_a_start] or starts
+    lane_length = lanes.length
     paths: list[np.ndarray] = []
     for i in starts:
-        _, s_av, _ = proj[i]
-        first = lanes[i][1]
-        arc = _arc(first)
+        s_av = float(s_av_all[i])
+        first = lanes.points(i)
+        arc = lanes.lane_arc(i)
         keep = arc >= s_av - cfg.ref_back_margin
         head = first[keep]
         ahead0 = arc[-1] - s_av
         stack = [(i, [head], ahead0, 0)]
         while stack and len(paths) < _MAX_PATHS:
             lane, pieces, ahead, depth = stack.pop()
-            nxt = succ[lane] if ahead < cfg.ref_build_length else []
-            if not nxt or depth >= _MAX_DEPTH:
+            nxt = succ[lane] if ahead < cfg.ref_build_length else ()
+            if len(nxt) == 0 or depth >= _MAX_DEPTH:
                 paths.append(np.concatenate(pieces, 0))
                 continue
             for j in nxt:
-                pts = lanes[j][1]
-                stack.append((j, pieces + [pts[1:]], ahead + _arc(pts)[-1], depth + 1))
+                pts = lanes.points(j)
+                stack.append((j, pieces + [pts[1:]], ahead + lane_length[j], depth + 1))
     # Keep paths long enough ahead of the AV (unless none is).
     ahead_len = [
         (_arc(p)[-1] - min(cfg.ref_back_margin, _project(p, av_xy)[1])) for p in paths
