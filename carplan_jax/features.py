@@ -65,6 +65,113 @@ _AGENT_CLASS = np.array(
 )
 
 
+# Squared distances: exact, but mostly computed the fast way.
+#
+# The feature definitions compare or rank squared distances written as
+# `jnp.sum((a - b) ** 2, -1)`. XLA evaluates that reduction over the size-2
+# axis without fusing a multiply into the add (bit for bit numpy's dx*dx + dy*dy),
+# but slowly (tens of ns per pair on CPU, most of the feature time). The same sum
+# written elementwise runs 30x faster, yet XLA contracts it into a fused
+# multiply-add, which rounds once instead of twice: the two differ by at most a
+# few units in the last place (relative 2**-22). So every comparison uses the
+# fast value where it lies clearly (relative `_SURE`) on one side of the
+# threshold, and the few others are recomputed with the exact expression: the
+# results equal those of the exact expression everywhere.
+_SURE = 1e-5
+_REFINE_CHUNK = 64
+
+
+def _sq_dist_exact(a: jax.Array, b: jax.Array) -> jax.Array:
+    """`(...)` squared distance of `(..., 2)` points, as the features define it."""
+    return jnp.sum((a - b) ** 2, -1)
+
+
+def _min_sq_dist_fast(
+    points: jax.Array, targets: jax.Array, target_valid: jax.Array
+) -> jax.Array:
+    """`(N,)` min over valid targets `(T, 2)` of the squared distance of `(N, 2)` points.
+
+    Within a relative 2**-22 of the exact value (`_BIG` exactly when no target
+    is valid); one pass over the points per target instead of an `(N, T, 2)` array.
+    """
+    px, py = points[:, 0], points[:, 1]
+
+    def closer(t, best):
+        dx, dy = px - targets[t, 0], py - targets[t, 1]
+        return jnp.minimum(best, jnp.where(target_valid[t], dx * dx + dy * dy, _BIG))
+
+    init = jnp.full(px.shape, _BIG, px.dtype)
+    return jax.lax.fori_loop(0, targets.shape[0], closer, init, unroll=8)
+
+
+def _min_sq_dist_exact(
+    points: jax.Array, targets: jax.Array, target_valid: jax.Array
+) -> jax.Array:
+    """`_min_sq_dist_fast` with the exact expression (`(N, T, 2)` at once)."""
+    d2 = _sq_dist_exact(points[:, None, :], targets[None])
+    return jnp.where(target_valid[None], d2, _BIG).min(-1)
+
+
+def _refine(values: jax.Array, todo: jax.Array, exact, chunk: int = _REFINE_CHUNK):
+    """`values` with the entries flagged in `todo` replaced by `exact(indices)`.
+
+    Args:
+      values: `(N,)` fast values.
+      todo: `(N,)` bool, the entries to recompute (usually none or a few).
+      exact: `(K,) int indices -> (K,)` exact values (indices < N).
+      chunk: entries recomputed per loop iteration.
+    """
+    n = values.shape[0]
+
+    def pending(carry):
+        return carry[1].any()
+
+    def recompute(carry):
+        vals, left = carry
+        # The first `chunk` flagged entries (top_k: lowest index first among
+        # equals; much cheaper than `jnp.nonzero` on CPU).
+        idx = jax.lax.top_k(left.astype(jnp.float32), min(chunk, n))[1]
+        idx = jnp.where(left[idx], idx, n)
+        vals = vals.at[idx].set(exact(jnp.minimum(idx, n - 1)), mode="drop")
+        return vals, left.at[idx].set(False, mode="drop")
+
+    return jax.lax.while_loop(pending, recompute, (values, todo))[0]
+
+
+def _near_any(
+    points: jax.Array, targets: jax.Array, target_valid: jax.Array, radius2: float
+) -> jax.Array:
+    """`(N,)` exact `min_t sq_dist(points, targets[valid]) <= radius2`."""
+    fast = _min_sq_dist_fast(points, targets, target_valid)
+    unsure = jnp.abs(fast - radius2) <= _SURE * radius2
+    d2 = _refine(
+        fast,
+        unsure,
+        lambda i: _min_sq_dist_exact(points[i], targets, target_valid),
+    )
+    return d2 <= radius2
+
+
+def _exact_where_ranked(fast: jax.Array, k: int, exact) -> jax.Array:
+    """`fast` with exact values wherever they can decide the `k` smallest.
+
+    The `k` smallest entries (ties: lowest index first, as `lax.top_k`) of the
+    result are those of the exact values, and so are their values; entries that
+    cannot be among them keep their fast value. `_BIG` entries are exact.
+
+    Args:
+      fast: `(N,)` values within a relative 2**-22 of the exact ones.
+      k: how many of the smallest matter.
+      exact: `(K,) int indices -> (K,)` exact values.
+    """
+    padded = fast
+    if fast.shape[0] < k:
+        padded = jnp.concatenate([fast, jnp.full((k - fast.shape[0],), _BIG)])
+    kth = -jax.lax.top_k(-padded, k)[0][-1]
+    contender = (fast < _BIG) & (fast <= kth * (1 + _SURE) + 1e-12)
+    return _refine(fast, contender, exact, chunk=k)
+
+
 @struct.dataclass
 class MapPolylines:
     """Roadgraph cut into pieces, global frame (once per scenario).
@@ -116,9 +223,7 @@ def prepare_map_polylines(
     log = state.log_trajectory
     av_xy = log.xy[sdc]  # (T, 2)
     av_valid = log.valid[sdc]
-    d2 = jnp.sum((xy[:, None, :] - av_xy[None]) ** 2, -1)  # (Rg, T)
-    d2 = jnp.where(av_valid[None], d2, _BIG)
-    near = d2.min(-1) <= config.radius**2
+    near = _near_any(xy, av_xy, av_valid, config.radius**2)
     valid = rg.valid & (cls >= 0) & near
     same_prev = (
         (rg.ids[1:] == rg.ids[:-1])
@@ -134,27 +239,32 @@ def prepare_map_polylines(
     pos = idx - start_idx
     step = num_p - 1
     is_boundary = valid & (is_start | (pos % step == 0))
-    piece = jnp.cumsum(is_boundary) - 1
-    slot = pos % step
     nxt = jnp.concatenate([xy[1:], xy[-1:]], 0)
     vec = jnp.where(same_next[:, None], nxt - xy, 0.0)
 
+    # Gathered, not scattered (scatters are slow on CPU): piece s starts at its
+    # boundary sample b_s and holds b_s + j (j < P) while those stay in b_s's
+    # polyline; the last, b_s + P - 1, is the next piece's boundary (so pieces
+    # share it).
     n_pieces = config.max_map_pieces
-    piece = jnp.where(valid, piece, n_pieces)  # out of range -> dropped
-    out_xy = jnp.zeros((n_pieces, num_p, 2), jnp.float32)
-    out_vec = jnp.zeros((n_pieces, num_p, 2), jnp.float32)
-    out_valid = jnp.zeros((n_pieces, num_p), bool)
-    out_xy = out_xy.at[piece, slot].set(xy, mode="drop")
-    out_vec = out_vec.at[piece, slot].set(vec, mode="drop")
-    out_valid = out_valid.at[piece, slot].set(valid, mode="drop")
-    # A continuing boundary point also closes the previous piece.
-    second = jnp.where(is_boundary & same_prev, piece - 1, n_pieces)
-    out_xy = out_xy.at[second, step].set(xy, mode="drop")
-    out_vec = out_vec.at[second, step].set(vec, mode="drop")
-    out_valid = out_valid.at[second, step].set(valid, mode="drop")
-    first = jnp.where(is_boundary, piece, n_pieces)
-    out_cls = jnp.full((n_pieces,), -1, jnp.int32).at[first].set(cls, mode="drop")
-    out_id = jnp.full((n_pieces,), -1, jnp.int32).at[first].set(rg.ids, mode="drop")
+    n = rg.num_points
+    piece = jnp.cumsum(is_boundary) - 1
+    start = (
+        jnp.full((n_pieces,), n, jnp.int32)
+        .at[jnp.where(is_boundary, piece, n_pieces)]
+        .set(idx.astype(jnp.int32), mode="drop")
+    )  # (S,) b_s; n = no piece
+    src = start[:, None] + jnp.arange(num_p)[None]  # (S, P)
+    src_c = jnp.minimum(src, n - 1)
+    start_c = jnp.minimum(start, n - 1)
+    out_valid = (
+        (src < n) & valid[src_c] & (start_idx[src_c] == start_idx[start_c][:, None])
+    )
+    out_xy = jnp.where(out_valid[..., None], xy[src_c], 0.0).astype(jnp.float32)
+    out_vec = jnp.where(out_valid[..., None], vec[src_c], 0.0).astype(jnp.float32)
+    has_piece = start < n
+    out_cls = jnp.where(has_piece, cls[start_c], -1).astype(jnp.int32)
+    out_id = jnp.where(has_piece, rg.ids[start_c], -1).astype(jnp.int32)
     return MapPolylines(
         xy=out_xy, vec=out_vec, valid=out_valid, cls=out_cls, lane_id=out_id
     )
@@ -330,12 +440,38 @@ def _pieces_on_route(
         [stored_xy[:, 1:] - stored_xy[:, :-1], stored_xy[:, -1:] - stored_xy[:, -2:-1]],
         1,
     )
-    pts = stored_xy.reshape(-1, 2)
-    head = jnp.arctan2(seg[..., 1], seg[..., 0]).reshape(-1)
-    d2 = jnp.sum((center[:, None, :2] - pts[None]) ** 2, -1)  # (M, P0 * Q0)
-    dh = jnp.abs(geometry.wrap_angle(center[:, None, 2] - head[None]))
-    hit = route.reshape(-1)[None] & (d2 <= _ON_ROUTE_DIST**2) & (dh <= np.pi / 4)
-    return is_lane & hit.any(-1)
+    head = jnp.arctan2(seg[..., 1], seg[..., 0])  # (P0, Q0)
+    r2 = _ON_ROUTE_DIST**2
+    num_q = stored_xy.shape[1]
+    # Usually one line is on the route: visit only those (on-route lines first).
+    lines = jnp.argsort(~route.any(-1), stable=True)
+    num_route = route.any(-1).sum()
+
+    def on_line(p):
+        pts = stored_xy[p]
+        dh = jnp.abs(geometry.wrap_angle(center[:, None, 2] - head[p][None]))
+        aligned = route[p][None] & (dh <= np.pi / 4)  # (M, Q0)
+        dx = center[:, None, 0] - pts[None, :, 0]
+        dy = center[:, None, 1] - pts[None, :, 1]
+        fast = (dx * dx + dy * dy).reshape(-1)
+        unsure = aligned.reshape(-1) & (jnp.abs(fast - r2) <= _SURE * r2)
+        d2 = _refine(
+            fast,
+            unsure,
+            lambda k: _sq_dist_exact(center[k // num_q, :2], pts[k % num_q]),
+        ).reshape(aligned.shape)
+        return (aligned & (d2 <= r2)).any(-1)
+
+    def visit(carry):
+        i, hit = carry
+        return i + 1, hit | on_line(lines[i])
+
+    _, hit = jax.lax.while_loop(
+        lambda carry: carry[0] < num_route,
+        visit,
+        (jnp.zeros((), num_route.dtype), jnp.zeros(center.shape[:1], bool)),
+    )
+    return is_lane & hit
 
 
 def build_features(
@@ -601,10 +737,13 @@ def _road_edges_near_path(
     rg = state.roadgraph_points
     is_edge = rg.valid & ((rg.types == 15) | (rg.types == 16))
     xy = geometry.to_frame(rg.xy, origin, yaw)  # (Rg, 2)
-    d2 = jnp.sum((xy[:, None] - av_xy[None, ::4]) ** 2, -1)  # (Rg, T'/4)
-    d2 = jnp.where(av_valid[None, ::4], d2, _BIG).min(-1)
-    d2 = jnp.where(is_edge, d2, _BIG)
+    path, path_ok = av_xy[::4], av_valid[::4]  # (T'/4, 2)
     num_e = config.num_edge_points
+    d2 = _exact_where_ranked(
+        jnp.where(is_edge, _min_sq_dist_fast(xy, path, path_ok), _BIG),
+        num_e,
+        lambda i: _min_sq_dist_exact(xy[i], path, path_ok),
+    )
     if d2.shape[0] < num_e:
         d2 = jnp.concatenate([d2, jnp.full((num_e - d2.shape[0],), _BIG)])
     _, sel = jax.lax.top_k(-d2, num_e)
