@@ -140,9 +140,21 @@ def _lanes(rg, include_bike: bool) -> _LaneSet | None:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class _Successors:
+    """Successor lists of all lanes (compressed rows: lane i -> `col[ptr[i]:ptr[i+1]]`)."""
+
+    ptr: np.ndarray
+    col: np.ndarray
+
+    def __getitem__(self, lane: int) -> np.ndarray:
+        """`(n,)` ascending successor lanes of `lane`."""
+        return self.col[self.ptr[lane] : self.ptr[lane + 1]]
+
+
 def _successors(
     lanes: _LaneSet, tol: float, max_turn: float, bridge_tol: float
-) -> list[np.ndarray]:
+) -> _Successors:
     """Successor lanes of every lane (ascending indices), see the module doc."""
     xy, first_i, last_i = lanes.xy, lanes.first, lanes.last
     first, last = xy[first_i], xy[last_i]
@@ -172,36 +184,48 @@ def _successors(
         ahead = np.einsum("kd,kd->k", gap, end_dir[row[dead]]) > 0
         conn[dead] = (dist[dead] < bridge_tol) & turn_ok[dead] & ahead
     row, col = row[conn], col[conn]
-    return np.split(col, np.searchsorted(row, np.arange(1, len(lanes))))
+    return _Successors(np.searchsorted(row, np.arange(len(lanes) + 1)), col)
 
 
 def _project_lanes(
-    lanes: _LaneSet, p: np.ndarray
+    lanes: _LaneSet, p: np.ndarray, reach: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`_project` of point `p` on every lane at once.
+    """`_project` of point `p` on every lane within `reach` of it.
 
     Returns:
-      `(L,)` distance, arc length and segment heading of each lane's projection.
+      `(L,)` distance, arc length and segment heading of each lane's projection;
+      `inf`, 0, 0 for lanes further than `reach`.
     """
     xy = lanes.xy
-    a, b = xy[:-1], xy[1:]
-    ab = b - a
+    num_lanes = len(lanes)
+    # Segment k joins points k and k + 1 (the one after a lane's last point
+    # joins two lanes: never used). A segment is further than `reach` from p
+    # when its start is further than `reach` plus its length (Chebyshev bounds
+    # the Euclidean distance from below); only the others are projected on.
+    ab_all = xy[1:] - xy[:-1]
+    off = np.abs(xy[:-1] - p).max(-1) - np.abs(ab_all).sum(-1)
+    own = np.ones(len(xy) - 1, bool)
+    own[lanes.last[:-1]] = False
+    k = np.flatnonzero(own & (off <= reach + 1.0))
+    lane_of = np.repeat(np.arange(num_lanes), lanes.count)[k]
+    a, ab = xy[k], ab_all[k]
     ll = np.maximum(np.sum(ab**2, -1), 1e-12)
     u = np.clip(np.sum((p - a) * ab, -1) / ll, 0.0, 1.0)
     proj = a + u[:, None] * ab
     d = np.linalg.norm(proj - p, axis=-1)
-    # Segment k joins points k and k + 1: the one after each lane's last point
-    # joins two lanes.
-    d = np.append(d, np.inf)
-    d[lanes.last] = np.inf
-    best = np.minimum.reduceat(d, lanes.first)
-    lane_of = np.repeat(np.arange(len(lanes)), lanes.count)
+    best = np.full(num_lanes, np.inf)
+    np.minimum.at(best, lane_of, d)
+    # Each lane's first nearest segment (as np.argmin picks).
     hits = np.flatnonzero(d == best[lane_of])
-    _, at = np.unique(lane_of[hits], return_index=True)
-    i = hits[at]  # each lane's first nearest segment, as np.argmin picks
-    head = np.arctan2(ab[i, 1], ab[i, 0])
-    s = lanes.arc[i] + u[i] * np.sqrt(ll[i])
-    return d[i], s, head
+    lanes_hit, at = np.unique(lane_of[hits], return_index=True)
+    i = hits[at]
+    dist = np.full(num_lanes, np.inf)
+    s_av = np.zeros(num_lanes)
+    head = np.zeros(num_lanes)
+    dist[lanes_hit] = d[i]
+    head[lanes_hit] = np.arctan2(ab[i, 1], ab[i, 0])
+    s_av[lanes_hit] = lanes.arc[k[i]] + u[i] * np.sqrt(ll[i])
+    return dist, s_av, head
 
 
 def _lane_graph_paths(
@@ -213,7 +237,8 @@ def _lane_graph_paths(
     succ = _successors(
         lanes, cfg.lane_connect_tol, cfg.lane_connect_heading, cfg.lane_bridge_tol
     )
-    dist, s_av_all, head_all = _project_lanes(lanes, av_xy)
+    reach = 2 * cfg.lane_start_radius
+    dist, s_av_all, head_all = _project_lanes(lanes, av_xy, reach)
     heading_ok = np.abs(_wrap(head_all - av_yaw)) < cfg.lane_start_heading
     starts = []
     for radius in (cfg.lane_start_radius, 2 * cfg.lane_start_radius):
