@@ -16,8 +16,18 @@ Scenario alternating):
 `--mode prefetcher`: `data.Prefetcher` waiting and producer time with a producer
 that sleeps `--delay` s per batch and a consumer that works `--work` s.
 
+`--mode samples`: what one stream worker spends per sample without the feature
+cache: `data.SampleBuilder` (reference lines + the jitted features and targets)
+on a batch of `--batch` copies of each real WOMD scene and on a batch of
+`--synthetic` distinct synthetic scenes, after a warm-up (compilation excluded);
+medians over `--repeats` batches of wall time and of process CPU time per
+sample, with the reference-line share. `--ref CHECKOUT` measures another
+checkout of the project the same way, alternating child processes with this one
+(`--rounds` each), and reports the per-scene ratio of the medians.
+
   python bench/bench_input.py --shards 200 --workers 1 2
   python bench/bench_input.py --mode prefetcher --batches 10 --delay 0.05 --work 0.1
+  python bench/bench_input.py --mode samples --batch 32 --ref ../ref_checkout
 """
 
 from __future__ import annotations
@@ -34,8 +44,12 @@ import sys
 import tempfile
 import time
 
+import numpy as np
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+# `--mode samples` measures the code of another checkout in a child process.
+CODE_ROOT = pathlib.Path(os.environ.get("BENCH_INPUT_CODE_ROOT", ROOT)).resolve()
+sys.path.insert(0, str(CODE_ROOT))
 
 from carplan_jax import data  # noqa: E402
 
@@ -203,9 +217,179 @@ def run_child(a, workers: int, use_shards: int, glob: str) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _scenes(num_synthetic: int) -> dict[str, list]:
+    """The two real WOMD scenes and `num_synthetic` synthetic ones (numpy)."""
+    import jax  # noqa: PLC0415
+
+    from waymax_lite import io  # noqa: PLC0415
+
+    out = {
+        name: [jax.tree.map(np.asarray, next(iter(io.load_womd(str(path)))))]
+        for name, path in REAL.items()
+    }
+    synthetic = data.generate_states(range(num_synthetic))
+    out["synthetic"] = [jax.tree.map(np.asarray, s) for s in synthetic]
+    return out
+
+
+def sample_cost(a) -> dict:
+    """Per-sample wall / CPU time of `SampleBuilder` on each scene set (this code)."""
+    import jax  # noqa: PLC0415
+
+    from carplan_jax import config as _config  # noqa: PLC0415
+    from carplan_jax import reference_lines  # noqa: PLC0415
+
+    fc = _config.load_config(a.config).features
+    builder = data.SampleBuilder(fc, chunk=a.batch, fixed_chunk=True)
+    out = {}
+    for name, scenes in _scenes(a.synthetic).items():
+        batch = [scenes[i % len(scenes)] for i in range(a.batch)]
+        builder(batch)  # compile
+        wall, cpu, ref = [], [], []
+        for _ in range(a.repeats):
+            t0, c0 = time.perf_counter(), time.process_time()
+            builder(batch)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+            t0 = time.perf_counter()
+            for state in batch:
+                reference_lines.build_reference_lines(state, fc)
+            ref.append(time.perf_counter() - t0)
+        per = 1e3 / a.batch
+        out[name] = {
+            "distinct_scenes": len(scenes),
+            "ms_per_sample_wall": [t * per for t in wall],
+            "ms_per_sample_cpu": [t * per for t in cpu],
+            "ms_per_sample_reference_lines": [t * per for t in ref],
+        }
+    return {
+        "code": str(pathlib.Path(data.__file__).resolve().parents[1]),
+        "commit": _git_head(pathlib.Path(data.__file__).resolve().parents[1]),
+        "jax": jax.__version__,
+        "scenes": out,
+    }
+
+
+def _git_head(root: pathlib.Path) -> str | None:
+    out = subprocess.run(
+        ["git", "-C", str(root), "rev-parse", "HEAD"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    dirty = subprocess.run(
+        ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    if out.returncode:
+        return None
+    return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+
+
+def _run_sample_child(a, code_root: pathlib.Path) -> dict:
+    cmd = [
+        sys.executable,
+        __file__,
+        "--mode",
+        "samples",
+        "--child",
+        "--batch",
+        str(a.batch),
+        "--repeats",
+        str(a.repeats),
+        "--synthetic",
+        str(a.synthetic),
+        "--config",
+        a.config,
+    ]
+    env = {
+        **os.environ,
+        "JAX_PLATFORMS": "cpu",
+        "BENCH_INPUT_CODE_ROOT": str(code_root),
+        "PYTHONPATH": str(code_root),
+    }
+    out = subprocess.run(
+        cmd, capture_output=True, text=True, env=env, cwd=code_root, check=False
+    )
+    if out.returncode:
+        raise RuntimeError(f"child failed: {out.stderr[-2000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def samples(a) -> dict:
+    """`--mode samples`: this code (and `--ref`), child processes alternating."""
+    import statistics  # noqa: PLC0415
+
+    import jax  # noqa: PLC0415
+
+    from carplan_jax import provenance  # noqa: PLC0415
+
+    trees = {"this": ROOT}
+    if a.ref:
+        trees["ref"] = pathlib.Path(a.ref).resolve()
+    load = [os.getloadavg()]
+    runs: dict[str, list[dict]] = {k: [] for k in trees}
+    for _ in range(a.rounds):
+        for key, root in trees.items():
+            runs[key].append(_run_sample_child(a, root))
+            load.append(os.getloadavg())
+
+    def medians(key: str) -> dict:
+        scenes = runs[key][0]["scenes"]
+        return {
+            name: {
+                field.replace("ms_per_sample_", "median_ms_per_sample_"): (
+                    statistics.median(
+                        v for r in runs[key] for v in r["scenes"][name][field]
+                    )
+                )
+                for field in scenes[name]
+                if field.startswith("ms_per_sample")
+            }
+            | {"distinct_scenes": scenes[name]["distinct_scenes"]}
+            for name in scenes
+        }
+
+    out = {
+        "machine": {
+            "cpu": provenance.cpu_model(),
+            "cpus": os.cpu_count(),
+            "python": sys.version.split()[0],
+            "jax": jax.__version__,
+            "numpy": np.__version__,
+            "load_average_1_5_15": load,
+        },
+        "feature_config": a.config,
+        "batch": a.batch,
+        "repeats_per_round": a.repeats,
+        "rounds": a.rounds,
+        "budget_ms_per_sample": 250.0 / 32,
+    }
+    for key in trees:
+        out[key] = {
+            "code": runs[key][0]["code"],
+            "commit": runs[key][0]["commit"],
+            "scenes": medians(key),
+        }
+    if a.ref:
+        out["speedup_ref_over_this"] = {
+            name: {
+                kind: out["ref"]["scenes"][name][f"median_ms_per_sample_{kind}"]
+                / out["this"]["scenes"][name][f"median_ms_per_sample_{kind}"]
+                for kind in ("wall", "cpu", "reference_lines")
+            }
+            for name in out["this"]["scenes"]
+        }
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--mode", choices=["stream", "prefetcher"], default="stream")
+    p.add_argument(
+        "--mode", choices=["stream", "prefetcher", "samples"], default="stream"
+    )
     p.add_argument("--shards", type=int, default=200)
     p.add_argument("--per-shard", type=int, default=2)
     p.add_argument("--dir", default=None, help="where the glob is written (temp)")
@@ -225,6 +409,10 @@ def main(argv=None) -> int:
             "checkpoint's run on the 2-core CPU machine)"
         ),
     )
+    # samples mode
+    p.add_argument("--ref", default=None, help="another checkout to compare with")
+    p.add_argument("--rounds", type=int, default=2, help="child processes per tree")
+    p.add_argument("--synthetic", type=int, default=32, help="synthetic scenes")
     # prefetcher mode
     p.add_argument("--delay", type=float, default=0.05)
     p.add_argument("--work", type=float, default=0.1)
@@ -235,7 +423,13 @@ def main(argv=None) -> int:
     p.add_argument("--use-shards", type=int, default=0, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
-        print(json.dumps(child(a)))
+        print(json.dumps(sample_cost(a) if a.mode == "samples" else child(a)))
+        return 0
+    if a.mode == "samples":
+        if not all(path.exists() for path in REAL.values()):
+            print(f"the real WOMD files are needed: {WOMD}", file=sys.stderr)
+            return 1
+        print(json.dumps(samples(a), indent=2))
         return 0
     if a.mode == "prefetcher":
         out = {

@@ -38,21 +38,31 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
+def _norm(v: np.ndarray) -> np.ndarray:
+    """`(...)` Euclidean length of `(..., 2)` vectors.
+
+    Bit for bit `np.linalg.norm(v, axis=-1)` (the same squares, summed in the
+    same order, then `sqrt`), without its slow reduction over a size-2 axis.
+    """
+    x, y = v[..., 0], v[..., 1]
+    return np.sqrt(x * x + y * y)
+
+
 def _arc(xy: np.ndarray) -> np.ndarray:
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=-1)
+    seg = _norm(np.diff(xy, axis=0))
     return np.concatenate([[0.0], np.cumsum(seg)])
 
 
 def _project(xy: np.ndarray, p: np.ndarray) -> tuple[float, float, float]:
     """(distance, arc length, segment heading) of point p's projection on xy."""
     if len(xy) == 1:
-        return float(np.linalg.norm(xy[0] - p)), 0.0, 0.0
+        return float(_norm(xy[0] - p)), 0.0, 0.0
     a, b = xy[:-1], xy[1:]
     ab = b - a
     ll = np.maximum(np.sum(ab**2, -1), 1e-12)
     u = np.clip(np.sum((p - a) * ab, -1) / ll, 0.0, 1.0)
     proj = a + u[:, None] * ab
-    d = np.linalg.norm(proj - p, axis=-1)
+    d = _norm(proj - p)
     i = int(np.argmin(d))
     arc = _arc(xy)
     head = float(np.arctan2(ab[i, 1], ab[i, 0]))
@@ -125,7 +135,7 @@ def _lanes(rg, include_bike: bool) -> _LaneSet | None:
     first = np.concatenate([[0], brk])
     count = np.diff(np.concatenate([first, [idx.size]]))
     xy = np.stack([rg["x"][idx], rg["y"][idx]], -1).astype(np.float64)
-    seg = np.linalg.norm(np.diff(xy, axis=0), axis=-1)
+    seg = _norm(np.diff(xy, axis=0))
     arc = _runs_arc(seg, first, count)
     keep = (count >= 2) & (arc[first + count - 1] > 0.5)
     if not keep.any():
@@ -164,7 +174,7 @@ def _successors(
     h_end = np.arctan2(d_end[:, 1], d_end[:, 0])
     gap_x = last[:, 0, None] - first[None, :, 0]
     gap_y = last[:, 1, None] - first[None, :, 1]
-    dist = np.sqrt(gap_x * gap_x + gap_y * gap_y)  # = np.linalg.norm, bit for bit
+    dist = np.sqrt(gap_x * gap_x + gap_y * gap_y)  # = _norm
     # Only lane pairs within reach can connect: the rest of the (L, L) grid is
     # never needed.
     near = dist < max(tol, bridge_tol)
@@ -212,7 +222,7 @@ def _project_lanes(
     ll = np.maximum(np.sum(ab**2, -1), 1e-12)
     u = np.clip(np.sum((p - a) * ab, -1) / ll, 0.0, 1.0)
     proj = a + u[:, None] * ab
-    d = np.linalg.norm(proj - p, axis=-1)
+    d = _norm(proj - p)
     best = np.full(num_lanes, np.inf)
     np.minimum.at(best, lane_of, d)
     # Each lane's first nearest segment (as np.argmin picks).
@@ -290,7 +300,11 @@ def _resample(xy: np.ndarray, spacing: float, num: int) -> np.ndarray:
 def _follow_error(xy: np.ndarray, future: np.ndarray) -> float:
     if len(future) == 0:
         return 0.0
-    d = np.linalg.norm(future[:, None] - xy[None], axis=-1).min(-1)
+    # sqrt is monotonic: the sqrt of the nearest squared distance is the
+    # nearest distance, bit for bit.
+    dx = future[:, None, 0] - xy[None, :, 0]
+    dy = future[:, None, 1] - xy[None, :, 1]
+    d = np.sqrt((dx * dx + dy * dy).min(-1))
     return float(d.mean())
 
 
