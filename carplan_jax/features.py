@@ -86,21 +86,26 @@ def _sq_dist_exact(a: jax.Array, b: jax.Array) -> jax.Array:
     return jnp.sum((a - b) ** 2, -1)
 
 
+def _sq_dist_fast(a: jax.Array, b: jax.Array) -> jax.Array:
+    """`_sq_dist_exact` elementwise: within a relative 2**-22 of it."""
+    dx, dy = a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]
+    return dx * dx + dy * dy
+
+
 def _min_sq_dist_fast(
     points: jax.Array, targets: jax.Array, target_valid: jax.Array
 ) -> jax.Array:
-    """`(N,)` min over valid targets `(T, 2)` of the squared distance of `(N, 2)` points.
+    """`(N,)` nearest squared distance of `(N, 2)` points to valid `(T, 2)` targets.
 
     Within a relative 2**-22 of the exact value (`_BIG` exactly when no target
     is valid); one pass over the points per target instead of an `(N, T, 2)` array.
     """
-    px, py = points[:, 0], points[:, 1]
 
     def closer(t, best):
-        dx, dy = px - targets[t, 0], py - targets[t, 1]
-        return jnp.minimum(best, jnp.where(target_valid[t], dx * dx + dy * dy, _BIG))
+        d2 = _sq_dist_fast(points, targets[t])
+        return jnp.minimum(best, jnp.where(target_valid[t], d2, _BIG))
 
-    init = jnp.full(px.shape, _BIG, px.dtype)
+    init = jnp.full(points.shape[:1], _BIG, points.dtype)
     return jax.lax.fori_loop(0, targets.shape[0], closer, init, unroll=8)
 
 
@@ -435,7 +440,8 @@ def _pieces_on_route(
       reference_lines: `(P0, Q0)` stored lines (their `on_route` flags).
       stored_xy: `(P0, Q0, 2)` the same lines in the AV frame.
     """
-    route = reference_lines.valid & reference_lines.on_route  # (P0, Q0)
+    route = jnp.asarray(reference_lines.valid & reference_lines.on_route)  # (P0, Q0)
+    center, stored_xy = jnp.asarray(center), jnp.asarray(stored_xy)
     seg = jnp.concatenate(
         [stored_xy[:, 1:] - stored_xy[:, :-1], stored_xy[:, -1:] - stored_xy[:, -2:-1]],
         1,
@@ -451,9 +457,7 @@ def _pieces_on_route(
         pts = stored_xy[p]
         dh = jnp.abs(geometry.wrap_angle(center[:, None, 2] - head[p][None]))
         aligned = route[p][None] & (dh <= np.pi / 4)  # (M, Q0)
-        dx = center[:, None, 0] - pts[None, :, 0]
-        dy = center[:, None, 1] - pts[None, :, 1]
-        fast = (dx * dx + dy * dy).reshape(-1)
+        fast = _sq_dist_fast(center[:, None, :2], pts[None]).reshape(-1)
         unsure = aligned.reshape(-1) & (jnp.abs(fast - r2) <= _SURE * r2)
         d2 = _refine(
             fast,

@@ -152,7 +152,7 @@ def _lanes(rg, include_bike: bool) -> _LaneSet | None:
 
 @dataclasses.dataclass(frozen=True)
 class _Successors:
-    """Successor lists of all lanes (compressed rows: lane i -> `col[ptr[i]:ptr[i+1]]`)."""
+    """Successor lists of all lanes: lane i -> `col[ptr[i]:ptr[i + 1]]`."""
 
     ptr: np.ndarray
     col: np.ndarray
