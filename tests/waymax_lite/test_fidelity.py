@@ -332,12 +332,16 @@ def _capacity_tracks():
     ]
 
 
-def test_capacity_keeps_the_late_near_track():
+def test_capacity_keeps_the_current_tracks_before_a_late_near_one():
     data = _scenario_bytes(_capacity_tracks())
-    msg = "dropped 1 tracks, 1 of them valid at the current step"
+    msg = "dropped 1 tracks, 0 of them valid at the current step"
     with pytest.warns(io.TruncationWarning, match=msg):
         state = io.load_scenario_bytes(data, DatasetConfig(max_num_objects=3))
-    assert state.object_metadata.ids.tolist() == [500, 502, 503]
+    assert state.object_metadata.ids.tolist() == [500, 501, 503]
+    # With room for one other track, the current one nearest now wins.
+    with pytest.warns(io.TruncationWarning, match="dropped 2 tracks, 1 of them"):
+        two = io.load_scenario_bytes(data, DatasetConfig(max_num_objects=2))
+    assert two.object_metadata.ids.tolist() == [500, 503]
     full = io.load_scenario_bytes(data)
     assert full.object_metadata.ids[:4].tolist() == [500, 501, 502, 503]
 
@@ -346,9 +350,59 @@ def test_capacity_in_the_tf_example_reader():
     x = np.stack([x for x, _ in _capacity_tracks()])
     valid = np.stack([v for _, v in _capacity_tracks()])
     f = _example_features(x, valid)
-    with pytest.warns(io.TruncationWarning, match="dropped 1 tracks, 1 of them"):
+    with pytest.warns(io.TruncationWarning, match="dropped 1 tracks, 0 of them"):
         state = _load(f, config=DatasetConfig(max_num_objects=3))
-    assert state.object_metadata.ids.tolist() == [100, 102, 103]
+    assert state.object_metadata.ids.tolist() == [100, 101, 103]
+
+
+def _crowded_tracks(n_now=100, n_other=60):
+    """SDC at x = 0; `n_now` tracks valid only around t = 10, 200 m + away;
+    `n_other` tracks valid only in the past or the future, 5-10 m away.
+    Slots interleave the two kinds so slot order cannot explain a result."""
+    t = np.arange(T)
+    now = [(np.full(T, 200.0 + k), (t >= 8) & (t <= 12)) for k in range(n_now)]
+    other = [
+        (np.full(T, 5.0 + 0.05 * k), t < 8 if k % 2 else t > 12)
+        for k in range(n_other)
+    ]
+    tracks = [(np.zeros(T), np.ones(T, bool))]
+    for k in range(max(n_now, n_other)):
+        tracks += now[k : k + 1] + other[k : k + 1]
+    return tracks
+
+
+def _current_kept(state):
+    return int(np.asarray(state.log_trajectory.valid[:, 10]).sum())
+
+
+@pytest.mark.parametrize("reader", ["scenario", "example"])
+def test_capacity_on_a_crowded_scene_keeps_every_current_track(reader):
+    tracks = _crowded_tracks()  # 161 tracks, 101 valid now
+    msg = "dropped 33 tracks, 0 of them valid at the current step"
+    with pytest.warns(io.TruncationWarning, match=msg):
+        if reader == "scenario":
+            state = io.load_scenario_bytes(_scenario_bytes(tracks))
+        else:
+            x = np.stack([x for x, _ in tracks])
+            valid = np.stack([v for _, v in tracks])
+            state = _load(_example_features(x, valid))
+    assert state.log_trajectory.valid.shape[0] == 128
+    assert _current_kept(state) == 101
+    # The 27 slots left go to the nearest of the past / future tracks.
+    log = state.log_trajectory
+    seen = np.asarray(log.valid).any(-1) & ~np.asarray(log.valid[:, 10])
+    x = np.asarray(log.x).max(-1)[seen]
+    np.testing.assert_allclose(np.sort(x), 5.0 + 0.05 * np.arange(27), atol=1e-5)
+
+
+def test_capacity_with_more_current_tracks_than_slots_keeps_the_nearest_now():
+    tracks = _crowded_tracks(n_now=140, n_other=10)
+    msg = "dropped 23 tracks, 13 of them valid at the current step"
+    with pytest.warns(io.TruncationWarning, match=msg):
+        state = io.load_scenario_bytes(_scenario_bytes(tracks))
+    x_now = np.asarray(state.log_trajectory.x[:, 10])[1:]
+    assert _current_kept(state) == 128
+    np.testing.assert_array_equal(np.sort(x_now), 200.0 + np.arange(127))
 
 
 # ------------------------------------------------------------- 7. value checks

@@ -145,13 +145,15 @@ def test_object_capacity_keeps_sdc_and_tracks_to_predict(raw, state):
     keep_ids = set(meta.ids.tolist())
     prio = full.is_modeled | full.objects_of_interest | full.is_sdc
     assert set(full.ids[prio].tolist()) <= keep_ids
-    # The remaining slots come closest to the SDC over the whole scenario.
+    # The remaining slots go to the tracks valid now, nearest to the SDC now
+    # first (more than 16 are valid now here).
     t = state.log_trajectory
-    d = np.hypot(t.x - t.x[SDC_SLOT], t.y - t.y[SDC_SLOT])
-    d = np.where(t.valid & t.valid[SDC_SLOT], d, np.inf).min(-1)
+    d = np.hypot(t.x[:, 10] - t.x[SDC_SLOT, 10], t.y[:, 10] - t.y[SDC_SLOT, 10])
+    d = np.where(t.valid[:, 10], d, np.inf)
     rest = np.nonzero(~prio)[0]
     n_rest = 16 - prio.sum()
     nearest = rest[np.argsort(d[rest], kind="stable")[:n_rest]]
+    assert np.isfinite(d[nearest]).all()
     assert set(full.ids[nearest].tolist()) == keep_ids - set(full.ids[prio].tolist())
     # Rows are copied whole, in their original slot order.
     rows = [int(np.nonzero(full.ids == i)[0][0]) for i in meta.ids]

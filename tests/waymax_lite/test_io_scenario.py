@@ -198,9 +198,11 @@ def test_object_capacity(raw, state):
     assert meta.ids[meta.is_sdc].tolist() == [full.ids[SDC]]
     assert set(full.ids[TTP].tolist()) <= set(meta.ids.tolist())
     t = state.log_trajectory
-    # The rest by closest approach to the SDC over all valid steps.
-    d = np.hypot(t.x[:83] - t.x[SDC], t.y[:83] - t.y[SDC])
-    d = np.where(t.valid[:83] & t.valid[SDC], d, np.inf).min(-1)
+    # The rest: tracks valid now, nearest to the SDC now first (more than 8
+    # are valid now here).
+    d = np.hypot(t.x[:83, 10] - t.x[SDC, 10], t.y[:83, 10] - t.y[SDC, 10])
+    d = np.where(t.valid[:83, 10], d, np.inf)
+    assert np.isfinite(d).sum() > 8
     rest = [i for i in np.argsort(d, kind="stable") if i != SDC and i not in TTP]
     assert set(meta.ids.tolist()) == set(full.ids[[SDC, *TTP, *rest[:4]]].tolist())
     assert s.log_trajectory.shape == (8, 91)

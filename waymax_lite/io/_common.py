@@ -149,11 +149,13 @@ def select_objects(
 ) -> np.ndarray:
     """Slot indices to keep, in their original order, at most `capacity` of them.
 
-    If more tracks exist than `capacity`, keeps the SDC, then `priority` tracks
-    (tracks to predict, objects of interest), then the others by their closest
-    approach to the SDC over the whole scenario (`closest_approach`), so a vehicle
-    that comes near the SDC later beats one that was only ever far away; ties keep
-    the slot order. Warns once with what was dropped.
+    If more tracks exist than `capacity`, keeps, in this order: the SDC; the
+    `priority` tracks (tracks to predict, objects of interest); every track
+    valid at step `now`, nearest to the SDC at that step first; then the others
+    by their closest approach to the SDC over the whole scenario
+    (`closest_approach`). So no object on the road now is dropped while fewer
+    than `capacity` are valid now. Ties keep the slot order. Warns once with how
+    many tracks were dropped and how many of those are valid now.
 
     Args:
       capacity: max number of objects A.
@@ -162,14 +164,19 @@ def select_objects(
       priority: `(N,)` bool.
       xy: `(N, T, 2)` logged positions.
       valid: `(N, T)` bool logged validity.
-      now: the current step (for the warning's count).
+      now: the current step.
     """
     idx = np.nonzero(exists)[0]
     if len(idx) <= capacity:
         return idx
     sdc = int(np.argmax(is_sdc))
-    dist = closest_approach(xy, valid, sdc)
-    klass = np.where(is_sdc, 0, np.where(priority, 1, 2))
+    now_valid = valid[:, now]
+    xy64 = np.asarray(xy, np.float64)
+    d_now = np.linalg.norm(xy64[:, now] - xy64[sdc, now][None], axis=-1)
+    dist = np.where(now_valid, d_now, closest_approach(xy, valid, sdc))
+    klass = np.where(
+        is_sdc, 0, np.where(priority, 1, np.where(now_valid, 2, 3))
+    )
     order = np.lexsort((idx, dist[idx], klass[idx]))
     keep = np.sort(idx[order[:capacity]])
     dropped = idx[order[capacity:]]
