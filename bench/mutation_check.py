@@ -223,6 +223,34 @@ MUTATIONS = [
         (WL + "test_runner.py",),
         why="per-step metrics of a batch in reverse scenario order",
     ),
+    # --- pinned behaviours ------------------------------------------------------
+    Mutation(
+        "agent_heading_unwrapped",
+        "carplan_jax/features.py",
+        '    a_yaw = geometry.wrap_angle(hist["yaw"][sel_c] - yaw0)',
+        '    a_yaw = hist["yaw"][sel_c] - yaw0',
+        (CJ + "test_pins.py",),
+        k="relative_heading",
+        why="agents' relative headings not wrapped to [-pi, pi)",
+    ),
+    Mutation(
+        "balance_no_router_grad",
+        "carplan_jax/model/moe.py",
+        "    p = (probs * w).reshape(-1, e).sum(0) / t",
+        "    p = jax.lax.stop_gradient(probs * w).reshape(-1, e).sum(0) / t",
+        (CJ + "test_pins.py",),
+        k="balance",
+        why="the balance loss gives the router logits no gradient",
+    ),
+    Mutation(
+        "straight_class_or_zero",
+        "waymax_lite/evaluation.py",
+        '    out["per_class"] = per_class\n',
+        '    per_class["straight_"]["OR"] = 0.0\n    out["per_class"] = per_class\n',
+        (WL + "test_evaluation.py",),
+        k="aggregate",
+        why="the straight class's OR zeroed in the per-class aggregation",
+    ),
     # --- checkpointing -----------------------------------------------------------
     Mutation(
         "ckpt_drops_opt_state",

@@ -125,6 +125,31 @@ def test_aggregate_known_values():
     json.dumps(agg)
 
 
+def test_aggregate_per_class_with_an_offroad_episode_in_every_class():
+    # Class c: c + 2 episodes, the first off-road (and collided for c >= 1),
+    # the rest clean with full progress.
+    episodes, intention = [], []
+    for c in range(len(ev.INTENTION_CLASSES)):
+        for i in range(c + 2):
+            off = 5 + c if i == 0 else None
+            collide = 20 if (i == 0 and c >= 1) else None
+            episodes.append(_episode(prog_last=1.0, offroad_at=off, collide_at=collide))
+            intention.append(c)
+    per = {k: np.asarray(v) for k, v in EPISODE_FN(*_stack(*episodes)).items()}
+    agg = ev.aggregate(per, np.array(intention))
+    shares = []
+    for c, name in enumerate(ev.INTENTION_CLASSES):
+        n = c + 2
+        pc = agg["per_class"][name]
+        assert pc["count"] == n
+        np.testing.assert_allclose(pc["OR"], 100.0 / n, rtol=1e-6, err_msg=name)
+        np.testing.assert_allclose(pc["CR"], 100.0 * (c >= 1) / n, rtol=1e-6)
+        np.testing.assert_allclose(pc["AR[95:75]"], 100.0 * (n - 1) / n, rtol=1e-6)
+        shares.append(100.0 / n)
+    np.testing.assert_allclose(agg["class_mean"]["OR"], np.mean(shares), rtol=1e-6)
+    np.testing.assert_allclose(agg["OR"], 100.0 * 5 / len(intention), rtol=1e-6)
+
+
 def test_aggregate_rejects_bad_input():
     per = {k: np.zeros(3) for k in ev.EPISODE_KEYS}
     with pytest.raises(ValueError, match="episodes"):
