@@ -73,6 +73,11 @@ def non_sdc_mask(state: SimulatorState) -> jax.Array:
     return ~state.object_metadata.is_sdc
 
 
+def no_object_mask(state: SimulatorState) -> jax.Array:
+    """`(..., A)` False everywhere (the actor controls nothing)."""
+    return jnp.zeros_like(state.object_metadata.is_sdc)
+
+
 def valid_non_sdc_mask(state: SimulatorState) -> jax.Array:
     """`(..., A)` True for real tracks (`metadata.is_valid`) other than the SDC."""
     return state.object_metadata.is_valid & ~state.object_metadata.is_sdc

@@ -117,10 +117,18 @@ class Trajectory:
     Attributes (all `(..., num_objects, num_timesteps)`):
       x, y, z: position of the box centre [m].
       vel_x, vel_y: velocity [m/s].
-      yaw: box heading, CCW from +x, wrapped to [-pi, pi) [rad].
+      yaw: box heading, CCW from +x [rad] (-1 where invalid).
       valid: bool mask.
       timestamp_micros: int32 timestamps.
       length, width, height: box size [m], constant per object (-1 if never valid).
+
+    Yaw convention: the readers (`waymax_lite.io`, both formats) wrap every
+    logged yaw to [-pi, pi) as Waymax's loader does, `(yaw + pi) mod 2 pi - pi`
+    computed in float32, so a loaded log is Waymax's to the bit. Simulated yaws
+    are what the step that wrote them gives: the bicycle model wraps to
+    [-pi, pi), IDM agents copy a logged (wrapped) yaw, `DeltaGlobal` /
+    `DeltaLocal` add `dyaw` without wrapping (as in Waymax). Compare headings
+    through `geometry.wrap_angle` of their difference, never directly.
     """
 
     x: jax.Array  # [..., A, T]

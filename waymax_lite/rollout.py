@@ -37,8 +37,9 @@ def compat_preset(compat: str) -> dict[str, Any]:
     every object valid at t = 10 is an IDM agent, the final state t = 90 is not
     scored. 'waymax' (upstream Waymax): IDM agents at the end of their log keep
     their velocity, `TrajectoryUpdate.valid` is ignored by the update path,
-    objects whose box overlaps another at log t = 0 replay the log instead of
-    IDM, the final state is scored too.
+    replayed objects ('log' agents) are left out of the control mask so their
+    validity is the log's, objects whose box overlaps another at log t = 0
+    replay the log instead of IDM, the final state is scored too.
     """
     if compat not in COMPAT_MODES:
         raise ValueError(
@@ -165,6 +166,12 @@ def sim_agents_actor(
 ) -> _agents.Actor:
     """The actor for every object other than the SDC in the given agent mode.
 
+    In 'log' mode with `compat="waymax"` the actor controls no row (the update
+    path replays the log, validity included, as Waymax does for objects outside
+    its control mask); in 'latentdriver' it controls every non-SDC row with the
+    log's poses and validity, which the LatentDriver patch of the update path
+    turns into the same log validity.
+
     Args:
       config: rollout settings.
       excluded: `(..., A)` objects left out of IDM control (they replay the log
@@ -175,6 +182,11 @@ def sim_agents_actor(
         if excluded is not None:
             mask_fn = lambda s: _agents.valid_non_sdc_mask(s) & ~excluded  # noqa: E731
         return _agents.idm_route_actor(config.idm, mask_fn)
+    if config.compat == "waymax":
+        # Waymax leaves replayed objects out of the control mask, so the update
+        # path takes their poses and their validity from log[t + 1]; as
+        # controlled rows, objects that leave the log would stay valid.
+        return _agents.log_playback_actor(_agents.no_object_mask)
     return _agents.log_playback_actor(_agents.non_sdc_mask)
 
 

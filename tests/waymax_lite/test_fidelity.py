@@ -184,6 +184,17 @@ def test_parked_car_at_the_end_of_its_log_stays_at_rest(compat):
     np.testing.assert_allclose(np.hypot(sim.vel_x[1, 10:], sim.vel_y[1, 10:]), 0.0)
 
 
+@pytest.mark.parametrize("compat", ["latentdriver", "waymax"])
+def test_replayed_object_leaves_when_its_log_ends(compat):
+    state = _parked_then_gone_scene()
+    cfg = rollout.RolloutConfig(agents="log", compat=compat)
+    actor = runner.builtin_sdc_actor("constant_velocity")
+    out = jax.jit(lambda s: rollout.rollout(s, actor, cfg))(state)
+    sim = out.final_state.sim_trajectory
+    np.testing.assert_array_equal(sim.valid[1], state.log_trajectory.valid[1])
+    assert not bool(sim.valid[1, 41:].any())
+
+
 # -------------------------------------------------- 3. constant velocity, bicycle
 
 
@@ -362,8 +373,7 @@ def _crowded_tracks(n_now=100, n_other=60):
     t = np.arange(T)
     now = [(np.full(T, 200.0 + k), (t >= 8) & (t <= 12)) for k in range(n_now)]
     other = [
-        (np.full(T, 5.0 + 0.05 * k), t < 8 if k % 2 else t > 12)
-        for k in range(n_other)
+        (np.full(T, 5.0 + 0.05 * k), t < 8 if k % 2 else t > 12) for k in range(n_other)
     ]
     tracks = [(np.zeros(T), np.ones(T, bool))]
     for k in range(max(n_now, n_other)):

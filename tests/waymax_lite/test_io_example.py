@@ -88,6 +88,11 @@ def test_values_follow_the_file(state, feats):
     assert yaw.min() >= -np.pi and yaw.max() < np.pi
     np.testing.assert_allclose(np.cos(yaw), np.cos(raw_yaw), atol=1e-5)
     np.testing.assert_allclose(np.sin(yaw), np.sin(raw_yaw), atol=1e-5)
+    # Bit for bit the float32 wrap of Waymax's loader (a float64 wrap differs in
+    # the last bit for hundreds of these values).
+    raw32 = _all(feats, "bbox_yaw")[valid].astype(np.float32)
+    pi = np.float32(np.pi)
+    np.testing.assert_array_equal(yaw, np.mod(raw32 + pi, np.float32(2 * np.pi)) - pi)
     # Sizes: masked mean over valid steps, constant per object.
     raw_len = _all(feats, "length")
     for i in (0, SDC_SLOT, 50):

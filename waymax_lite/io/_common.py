@@ -103,9 +103,14 @@ LIGHT_STATES = tuple(range(9))
 
 
 def wrap_yaw(yaw: np.ndarray) -> np.ndarray:
-    """Wraps angles to [-pi, pi) as float32 (computed in float64)."""
-    y = np.mod(np.asarray(yaw, np.float64) + np.pi, 2 * np.pi) - np.pi
-    y = y.astype(np.float32)
+    """Wraps angles to [-pi, pi): `(yaw + pi) mod 2 pi - pi` in float32.
+
+    Computed in float32 as Waymax's loader does, so the loaded yaws are Waymax's
+    to the bit (in float64, about one logged yaw in ten differs by an ulp or two,
+    which sim agents that copy log yaws carry into every step).
+    """
+    pi = np.float32(np.pi)
+    y = np.mod(np.asarray(yaw, np.float32) + pi, np.float32(2 * np.pi)) - pi
     # float32(pi) > pi: a value just below pi can round up onto it.
     return np.where(y >= np.float32(np.pi), np.float32(-np.pi), y)
 
@@ -174,9 +179,7 @@ def select_objects(
     xy64 = np.asarray(xy, np.float64)
     d_now = np.linalg.norm(xy64[:, now] - xy64[sdc, now][None], axis=-1)
     dist = np.where(now_valid, d_now, closest_approach(xy, valid, sdc))
-    klass = np.where(
-        is_sdc, 0, np.where(priority, 1, np.where(now_valid, 2, 3))
-    )
+    klass = np.where(is_sdc, 0, np.where(priority, 1, np.where(now_valid, 2, 3)))
     order = np.lexsort((idx, dist[idx], klass[idx]))
     keep = np.sort(idx[order[:capacity]])
     dropped = idx[order[capacity:]]
