@@ -259,7 +259,9 @@ class IDMConfig:
       invalidate_on_end: at the end of the log: snap to the nearest log point,
         zero velocity, and remove the agent if it still moves faster than
         `end_speed_threshold` (LatentDriver: True; upstream Waymax: False, which
-        keeps the current velocity and extrapolates along the log heading).
+        keeps the current velocity but still moves the agent by IDM's step,
+        projected along the nearest log point's heading: a parked car at its
+        log end creeps 1 cm per step at zero velocity, as in Waymax).
       end_tolerance: nearest log point within this of the last valid log point
         counts as the end [m].
       off_log_tolerance: an advanced point farther than this from its nearest
@@ -268,6 +270,12 @@ class IDMConfig:
       dt: step length [s].
       max_lead_candidates: K, the nearest objects tested per agent (see
         `find_leads`); None tests all objects (brute force).
+      waymax_rounding: compute as Waymax does, to the float32 rounding: speeds
+        as `sqrt(vx^2 + vy^2)`, the lead distance as the norm of the offset to
+        the probe point placed at `x + cos(yaw) s` (not `s` itself), distances
+        to the log as `sqrt(dx^2 + dy^2)` (compat 'waymax'). False keeps
+        `hypot` and exact offsets, the arithmetic the 'latentdriver' tables
+        were measured with.
     """
 
     desired_vel: float = 30.0
@@ -284,6 +292,14 @@ class IDMConfig:
     end_speed_threshold: float = 1.0
     dt: float = 0.1
     max_lead_candidates: int | None = 16
+    waymax_rounding: bool = False
+
+
+def _norm(dx: jax.Array, dy: jax.Array, waymax_rounding: bool) -> jax.Array:
+    """`|(dx, dy)|`, rounded as Waymax's `linalg.norm` or as `hypot`."""
+    if waymax_rounding:
+        return jnp.sqrt(dx * dx + dy * dy)
+    return jnp.hypot(dx, dy)
 
 
 def _probe_offsets(config: IDMConfig) -> jax.Array:
@@ -374,7 +390,7 @@ def find_leads(
     x, y, yaw = current.x[:, 0], current.y[:, 0], current.yaw[:, 0]
     valid = current.valid[:, 0]
     half_l, half_w = current.length[:, 0] / 2, current.width[:, 0] / 2
-    speed = jnp.hypot(current.vel_x[:, 0], current.vel_y[:, 0])
+    speed = _norm(current.vel_x[:, 0], current.vel_y[:, 0], config.waymax_rounding)
     num = x.shape[0]
     xy = jnp.stack([x, y], -1)
     offsets = _probe_offsets(config)
@@ -409,7 +425,12 @@ def find_leads(
     probe_hit = jnp.any(hit, axis=-1)  # (A, P)
     has_lead = jnp.any(probe_hit, axis=-1)
     first = jnp.argmax(probe_hit, axis=-1)  # (A,)
-    lead_dist = jnp.where(has_lead, offsets[first], 0.0)
+    lead_dist = offsets[first]
+    if config.waymax_rounding:
+        # Waymax places the probe point first, then measures back to it.
+        c, s = jnp.cos(yaw), jnp.sin(yaw)
+        lead_dist = _norm(x - (c * lead_dist + x), y - (s * lead_dist + y), True)
+    lead_dist = jnp.where(has_lead, lead_dist, 0.0)
     first_hit = jnp.take_along_axis(hit, first[:, None, None], axis=1)[:, 0]
     lead_vel = jnp.min(jnp.where(first_hit, speed[idx], jnp.inf), axis=-1)
     lead_vel = jnp.where(has_lead, lead_vel, 0.0)
@@ -448,7 +469,8 @@ def _idm_single(
     """IDM update for one scenario: `sim`, `log` `(A, T)`, `t ()`."""
     current = sim.at(t)
     x, y, yaw = current.x[:, 0], current.y[:, 0], current.yaw[:, 0]
-    speed = jnp.hypot(current.vel_x[:, 0], current.vel_y[:, 0])
+    wr = config.waymax_rounding
+    speed = _norm(current.vel_x[:, 0], current.vel_y[:, 0], wr)
     lead_dist, lead_vel, has_lead, _ = find_leads(current, config)
     acc = idm_acceleration(speed, lead_dist, lead_vel, has_lead, config)
     new_speed = jnp.maximum(0.0, speed + acc * config.dt)
@@ -470,8 +492,8 @@ def _idm_single(
     hx, hy = jnp.cos(pyaw), jnp.sin(pyaw)
     along = hx * (qx - px) + hy * (qy - py)
     proj_x, proj_y = px + along * hx, py + along * hy
-    reached_end = (jnp.hypot(px - lx, py - ly) < config.end_tolerance) | (
-        jnp.hypot(qx - px, qy - py) > config.off_log_tolerance
+    reached_end = (_norm(px - lx, py - ly, wr) < config.end_tolerance) | (
+        _norm(qx - px, qy - py, wr) > config.off_log_tolerance
     )
     vel_x, vel_y = new_speed * cos, new_speed * sin
     valid = current.valid[:, 0]
@@ -482,14 +504,9 @@ def _idm_single(
         vel_y = jnp.where(reached_end, 0.0, vel_y)
         valid = valid & ~(reached_end & (new_speed > config.end_speed_threshold))
     else:
-        # Past the end there is no log to follow, so IDM's acceleration has
-        # nothing to act on: keep the current velocity (a parked car stays
-        # parked) and extrapolate along the last log heading.
-        keep = speed * config.dt
-        ex, ey = x + keep * cos, y + keep * sin
-        e_along = hx * (ex - px) + hy * (ey - py)
-        proj_x = jnp.where(reached_end, px + e_along * hx, proj_x)
-        proj_y = jnp.where(reached_end, py + e_along * hy, proj_y)
+        # Waymax: the advanced point is still projected along the nearest log
+        # point's heading (extrapolating past the end), only the velocity is
+        # frozen at its current value.
         vel_x = jnp.where(reached_end, current.vel_x[:, 0], vel_x)
         vel_y = jnp.where(reached_end, current.vel_y[:, 0], vel_y)
     col = lambda v: v[:, None]

@@ -36,10 +36,11 @@ def compat_preset(compat: str) -> dict[str, Any]:
     invalid action removes its object (LatentDriver's patch of the update path),
     every object valid at t = 10 is an IDM agent, the final state t = 90 is not
     scored. 'waymax' (upstream Waymax): IDM agents at the end of their log keep
-    their velocity, `TrajectoryUpdate.valid` is ignored by the update path,
-    replayed objects ('log' agents) are left out of the control mask so their
-    validity is the log's, objects whose box overlaps another at log t = 0
-    replay the log instead of IDM, the final state is scored too.
+    their velocity (and still advance by IDM's step), IDM rounds as Waymax does
+    (`IDMConfig.waymax_rounding`), `TrajectoryUpdate.valid` is ignored by the
+    update path, replayed objects ('log' agents) are left out of the control
+    mask so their validity is the log's, objects whose box overlaps another at
+    log t = 0 replay the log instead of IDM, the final state is scored too.
     """
     if compat not in COMPAT_MODES:
         raise ValueError(
@@ -48,7 +49,7 @@ def compat_preset(compat: str) -> dict[str, Any]:
     waymax = compat == "waymax"
     return {
         "sim": simulator.SimConfig(invalid_action_removes_object=not waymax),
-        "idm": _agents.IDMConfig(invalidate_on_end=not waymax),
+        "idm": _agents.IDMConfig(invalidate_on_end=not waymax, waymax_rounding=waymax),
         "score_final_state": waymax,
         "exclude_overlapping_at_start": waymax,
     }

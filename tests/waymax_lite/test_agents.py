@@ -283,6 +283,37 @@ def test_idm_stops_behind_stopped_lead():
     np.testing.assert_allclose(sim.x[2, 10:], 35.0)  # lead stays parked
 
 
+def test_idm_waymax_rounding_of_lead_speed_and_distance():
+    # Agent 0 far from the origin, heading 0.7 rad; object 1 about 4.3 m ahead
+    # (the first colliding probe point is 1 m + ... ahead), moving at
+    # (-1.9287109, -4.1589355) m/s, where sqrt(vx^2 + vy^2) and hypot differ
+    # in float32.
+    yaw = np.float32(0.7)
+    x0, y0 = np.float32(400.3), np.float32(-300.7)
+    x = jnp.stack([jnp.full(NUM_T, x0), jnp.full(NUM_T, x0 + 4.3 * np.cos(0.7))])
+    y = jnp.stack([jnp.full(NUM_T, y0), jnp.full(NUM_T, y0 + 4.3 * np.sin(0.7))])
+    state = _state(x, y=y, yaw=yaw)
+    cur = state.current_sim_trajectory
+    vx, vy = np.float32(-1.9287109), np.float32(-4.1589355)
+    cur = cur.replace(vel_x=cur.vel_x.at[1].set(vx), vel_y=cur.vel_y.at[1].set(vy))
+    sqrt_speed = np.sqrt(vx * vx + vy * vy)
+    assert sqrt_speed != np.hypot(vx, vy)  # the case is a real one
+    exact = agents.find_leads(cur, IDMConfig())
+    wm = agents.find_leads(cur, IDMConfig(waymax_rounding=True))
+    assert bool(exact[2][0]) and bool(wm[2][0])
+    s = float(exact[0][0])
+    assert s in (1.0, 2.0, 3.0)  # exact probe offset
+    # Waymax: the norm back to the probe point placed at x + cos(yaw) s.
+    c, sn = np.asarray(jnp.cos(yaw)), np.asarray(jnp.sin(yaw))
+    dx = x0 - (c * np.float32(s) + x0)
+    dy = y0 - (sn * np.float32(s) + y0)
+    want = np.sqrt(dx * dx + dy * dy)
+    assert want != np.float32(s)
+    assert float(wm[0][0]) == float(want)
+    assert float(wm[1][0]) == float(sqrt_speed)
+    assert float(exact[1][0]) == float(np.asarray(jnp.hypot(vx, vy)))
+
+
 @pytest.mark.parametrize("invalidate", [True, False])
 def test_idm_log_end(invalidate):
     valid = jnp.ones((3, NUM_T), bool).at[1, 31:].set(False)
@@ -302,16 +333,21 @@ def test_idm_log_end(invalidate):
         assert float(sim.x[1, gone[0] - 1]) <= 20.0 + 1e-4
     else:
         assert bool(sim.valid[1, :51].all())
-        # Past its log end (x = 20 at t = 30) the object keeps its velocity and
-        # is extrapolated along the last log heading: constant speed, straight.
+        # Past its log end (x = 20 at t = 30) Waymax freezes the velocity but
+        # still advances the point by IDM's step, (v + v') / 2 dt with the
+        # free-road v' = v + a (1 - (v / v0)^4) dt, projected along the last
+        # log heading: constant speed, straight, steps a bit longer than v dt.
         speed = np.hypot(np.asarray(sim.vel_x[1]), np.asarray(sim.vel_y[1]))
         np.testing.assert_allclose(speed[36:51], speed[35], rtol=1e-5)
-        assert speed[35] > 10.0  # IDM accelerated it while it had a log
+        v = speed[35]
+        assert v > 10.0  # IDM accelerated it while it had a log
         step = np.diff(np.asarray(sim.x[1, 36:51]))
-        np.testing.assert_allclose(step, speed[35] * 0.1, rtol=1e-4)
+        acc = cfg.max_accel * (1 - (v / cfg.desired_vel) ** cfg.delta)
+        np.testing.assert_allclose(step, v * 0.1 + 0.5 * acc * 0.01, rtol=1e-4)
         assert float(sim.x[1, 50]) > 40.0
-        # Upstream behaviour: a parked object at its log end stays at rest.
-        np.testing.assert_allclose(sim.x[2, 10:51], -40.0)
+        # A parked object at its log end: velocity 0, and it creeps by IDM's
+        # free-road step from rest, 2 / 2 * 0.1 * 0.1 = 1 cm per step.
+        np.testing.assert_allclose(np.diff(sim.x[2, 10:51]), 0.01, atol=1e-5)
         np.testing.assert_allclose(sim.vel_x[2, 10:51], 0.0)
         np.testing.assert_allclose(sim.y[1, 10:51], 0.0, atol=1e-5)
 

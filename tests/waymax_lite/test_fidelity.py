@@ -173,15 +173,21 @@ def _parked_then_gone_scene():
 
 
 @pytest.mark.parametrize("compat", ["latentdriver", "waymax"])
-def test_parked_car_at_the_end_of_its_log_stays_at_rest(compat):
+def test_parked_car_at_the_end_of_its_log(compat):
     state = _parked_then_gone_scene()
     cfg = rollout.RolloutConfig(agents="idm", compat=compat)
     actor = runner.builtin_sdc_actor("stationary")
     out = jax.jit(lambda s: rollout.rollout(s, actor, cfg))(state)
     sim = out.final_state.sim_trajectory
     assert bool(sim.valid[1, 10:].all())
-    np.testing.assert_allclose(sim.x[1, 10:], 35.0)
     np.testing.assert_allclose(np.hypot(sim.vel_x[1, 10:], sim.vel_y[1, 10:]), 0.0)
+    if compat == "latentdriver":  # snapped to its log point: at rest
+        np.testing.assert_allclose(sim.x[1, 10:], 35.0)
+    else:
+        # Waymax freezes the velocity (0) but still moves the car by IDM's
+        # free-road step, (0 + 0.2) / 2 * 0.1 = 1 cm, along its log heading.
+        np.testing.assert_allclose(np.diff(sim.x[1, 10:]), 0.01, atol=1e-5)
+        np.testing.assert_allclose(sim.y[1, 10:], 3.5, atol=1e-5)
 
 
 @pytest.mark.parametrize("compat", ["latentdriver", "waymax"])

@@ -65,3 +65,16 @@ def test_case_a_log_playback_matches_waymax_per_step_and_object():
     # Objects leave and enter as logged: the validity changes after t = 10.
     assert (ref["valid"][:, 11:] != ref["valid"][:, 10:11]).sum() > 1000
     assert ref["overlap"].any()
+
+
+def test_case_b_idm_matches_waymax_per_step_and_object():
+    ours, ref = _check_case("b")
+    c = W.compare(ours, ref)
+    assert c["pos_max"][0] <= 1e-3  # every object after one step
+    assert c["within_05"][-1] == 1.0  # at t = 90
+    # The IDM agents really moved off their logs (else the test proves little).
+    moved = np.hypot(
+        ref["x"][:, 90] - ref["x"][:, 10], ref["y"][:, 90] - ref["y"][:, 10]
+    )
+    assert (moved[ref["valid"][:, 90]] > 20.0).sum() >= 10
+    assert ref["overlap"].sum() == 42  # t = 47..88, as the README says
