@@ -165,8 +165,10 @@ MUTATIONS = [
     Mutation(
         "sat_own_axes_only",
         "waymax_lite/geometry.py",
-        "    axes = jnp.concatenate([axes_a, axes_b], axis=-2)",
-        "    axes = jnp.concatenate([axes_a, axes_a], axis=-2)",
+        "    axes = jnp.concatenate([axes_a, axes_b], axis=-2)  # (..., 4, 2)\n"
+        "    # (..., 4 axes, 4 corners)",
+        "    axes = jnp.concatenate([axes_a, axes_a], axis=-2)  # (..., 4, 2)\n"
+        "    # (..., 4 axes, 4 corners)",
         (WL + "test_geometry.py",),
         why="SAT tests only box a's axes",
     ),
@@ -250,6 +252,15 @@ MUTATIONS = [
         (WL + "test_evaluation.py",),
         k="aggregate",
         why="the straight class's OR zeroed in the per-class aggregation",
+    ),
+    Mutation(
+        "waymax_log_controlled",
+        "waymax_lite/rollout.py",
+        "        return _agents.log_playback_actor(_agents.no_object_mask)",
+        "        return _agents.log_playback_actor(_agents.non_sdc_mask)",
+        (WL + "test_fidelity.py", WL + "test_waymax_reference.py"),
+        k="leaves or case_a",
+        why="compat=waymax replayed objects controlled: they stay valid past their log",
     ),
     # --- checkpointing -----------------------------------------------------------
     Mutation(

@@ -91,7 +91,9 @@ def test_balance_term_of_the_loss_trains_the_router(tiny_params, tiny_item, tiny
     grads = jax.jit(jax.grad(bal))(tiny_params)
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]
     gates = [
-        (jax.tree_util.keystr(p), g) for p, g in flat if "gate" in jax.tree_util.keystr(p)
+        (jax.tree_util.keystr(p), g)
+        for p, g in flat
+        if "gate" in jax.tree_util.keystr(p)
     ]
     assert gates, "the tiny model has no router gate"
     norm = float(sum(jnp.sum(g**2) for _, g in gates)) ** 0.5
