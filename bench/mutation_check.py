@@ -254,6 +254,15 @@ MUTATIONS = [
         why="the straight class's OR zeroed in the per-class aggregation",
     ),
     Mutation(
+        "capacity_ignores_current",
+        "waymax_lite/io/_common.py",
+        "    klass = np.where(is_sdc, 0, np.where(priority, 1, np.where(now_valid, 2, 3)))",
+        "    klass = np.where(is_sdc, 0, np.where(priority, 1, 2))",
+        (WL + "test_fidelity.py",),
+        k="capacity",
+        why="capacity selection ranks current tracks with past / future ones",
+    ),
+    Mutation(
         "waymax_log_controlled",
         "waymax_lite/rollout.py",
         "        return _agents.log_playback_actor(_agents.no_object_mask)",
