@@ -165,8 +165,10 @@ MUTATIONS = [
     Mutation(
         "sat_own_axes_only",
         "waymax_lite/geometry.py",
-        "    axes = jnp.concatenate([axes_a, axes_b], axis=-2)",
-        "    axes = jnp.concatenate([axes_a, axes_a], axis=-2)",
+        "    axes = jnp.concatenate([axes_a, axes_b], axis=-2)  # (..., 4, 2)\n"
+        "    # (..., 4 axes, 4 corners)",
+        "    axes = jnp.concatenate([axes_a, axes_a], axis=-2)  # (..., 4, 2)\n"
+        "    # (..., 4 axes, 4 corners)",
         (WL + "test_geometry.py",),
         why="SAT tests only box a's axes",
     ),
@@ -222,6 +224,52 @@ MUTATIONS = [
         "np.asarray(x)[:n][::-1], out.metrics)",
         (WL + "test_runner.py",),
         why="per-step metrics of a batch in reverse scenario order",
+    ),
+    # --- pinned behaviours ------------------------------------------------------
+    Mutation(
+        "agent_heading_unwrapped",
+        "carplan_jax/features.py",
+        '    a_yaw = geometry.wrap_angle(hist["yaw"][sel_c] - yaw0)',
+        '    a_yaw = hist["yaw"][sel_c] - yaw0',
+        (CJ + "test_pins.py",),
+        k="relative_heading",
+        why="agents' relative headings not wrapped to [-pi, pi)",
+    ),
+    Mutation(
+        "balance_no_router_grad",
+        "carplan_jax/model/moe.py",
+        "    p = (probs * w).reshape(-1, e).sum(0) / t",
+        "    p = jax.lax.stop_gradient(probs * w).reshape(-1, e).sum(0) / t",
+        (CJ + "test_pins.py",),
+        k="balance",
+        why="the balance loss gives the router logits no gradient",
+    ),
+    Mutation(
+        "straight_class_or_zero",
+        "waymax_lite/evaluation.py",
+        '    out["per_class"] = per_class\n',
+        '    per_class["straight_"]["OR"] = 0.0\n    out["per_class"] = per_class\n',
+        (WL + "test_evaluation.py",),
+        k="aggregate",
+        why="the straight class's OR zeroed in the per-class aggregation",
+    ),
+    Mutation(
+        "capacity_ignores_current",
+        "waymax_lite/io/_common.py",
+        "    klass = np.where(is_sdc, 0, np.where(priority, 1, np.where(now_valid, 2, 3)))",
+        "    klass = np.where(is_sdc, 0, np.where(priority, 1, 2))",
+        (WL + "test_fidelity.py",),
+        k="capacity",
+        why="capacity selection ranks current tracks with past / future ones",
+    ),
+    Mutation(
+        "waymax_log_controlled",
+        "waymax_lite/rollout.py",
+        "        return _agents.log_playback_actor(_agents.no_object_mask)",
+        "        return _agents.log_playback_actor(_agents.non_sdc_mask)",
+        (WL + "test_fidelity.py", WL + "test_waymax_reference.py"),
+        k="leaves or case_a",
+        why="compat=waymax replayed objects controlled: they stay valid past their log",
     ),
     # --- checkpointing -----------------------------------------------------------
     Mutation(

@@ -88,6 +88,11 @@ def test_values_follow_the_file(state, feats):
     assert yaw.min() >= -np.pi and yaw.max() < np.pi
     np.testing.assert_allclose(np.cos(yaw), np.cos(raw_yaw), atol=1e-5)
     np.testing.assert_allclose(np.sin(yaw), np.sin(raw_yaw), atol=1e-5)
+    # Bit for bit the float32 wrap of Waymax's loader (a float64 wrap differs in
+    # the last bit for hundreds of these values).
+    raw32 = _all(feats, "bbox_yaw")[valid].astype(np.float32)
+    pi = np.float32(np.pi)
+    np.testing.assert_array_equal(yaw, np.mod(raw32 + pi, np.float32(2 * np.pi)) - pi)
     # Sizes: masked mean over valid steps, constant per object.
     raw_len = _all(feats, "length")
     for i in (0, SDC_SLOT, 50):
@@ -145,13 +150,15 @@ def test_object_capacity_keeps_sdc_and_tracks_to_predict(raw, state):
     keep_ids = set(meta.ids.tolist())
     prio = full.is_modeled | full.objects_of_interest | full.is_sdc
     assert set(full.ids[prio].tolist()) <= keep_ids
-    # The remaining slots come closest to the SDC over the whole scenario.
+    # The remaining slots go to the tracks valid now, nearest to the SDC now
+    # first (more than 16 are valid now here).
     t = state.log_trajectory
-    d = np.hypot(t.x - t.x[SDC_SLOT], t.y - t.y[SDC_SLOT])
-    d = np.where(t.valid & t.valid[SDC_SLOT], d, np.inf).min(-1)
+    d = np.hypot(t.x[:, 10] - t.x[SDC_SLOT, 10], t.y[:, 10] - t.y[SDC_SLOT, 10])
+    d = np.where(t.valid[:, 10], d, np.inf)
     rest = np.nonzero(~prio)[0]
     n_rest = 16 - prio.sum()
     nearest = rest[np.argsort(d[rest], kind="stable")[:n_rest]]
+    assert np.isfinite(d[nearest]).all()
     assert set(full.ids[nearest].tolist()) == keep_ids - set(full.ids[prio].tolist())
     # Rows are copied whole, in their original slot order.
     rows = [int(np.nonzero(full.ids == i)[0][0]) for i in meta.ids]
