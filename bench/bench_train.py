@@ -150,16 +150,27 @@ def measure(name: str, steps: int, repeats: int, overrides: list[str], dev: int)
     }
     for fn in fns.values():
         jax.block_until_ready(fn())
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            n = 10 if k == "matmul" else 1
-            t0 = time.perf_counter()
-            for _ in range(n):
-                out = fn()
-            jax.block_until_ready(out)
-            times[k].append((time.perf_counter() - t0) / n)
+
+    def timed_calls(n_rounds: int) -> None:
+        for _ in range(n_rounds):
+            for k, fn in fns.items():
+                n = 10 if k == "matmul" else 1
+                t0 = time.perf_counter()
+                for _ in range(n):
+                    out = fn()
+                jax.block_until_ready(out)
+                times[k].append((time.perf_counter() - t0) / n)
+
+    # Half the isolated calls before the loop and half after it, so that the
+    # loop's figures and the isolated ones see the same host on average.
+    timed_calls((repeats + 1) // 2)
+    with tempfile.TemporaryDirectory() as workdir:
+        summary = train.train(cfg, workdir, task=task, progress=False)
+    timed_calls(repeats // 2)
     med = {k: statistics.median(v) for k, v in times.items()}
     mm_rate = 2 * 1024**3 / med["matmul"] / 1e9
+    loop = summary["step_time_s"]
+    wait = summary["input_share"] * loop
     rec.update(
         grad_gflop=round(flops / 1e9, 2),
         grad_s=round(med["grad"], 4),
@@ -169,14 +180,6 @@ def measure(name: str, steps: int, repeats: int, overrides: list[str], dev: int)
         step_s=round(med["step"], 4),
         update_s=round(med["step"] - med["grad"], 4),
         params=int(sum(x.size for x in jax.tree.leaves(params["policy"]))),
-    )
-    holder.clear()  # frees the state's buffers before the loop
-
-    with tempfile.TemporaryDirectory() as workdir:
-        summary = train.train(cfg, workdir, task=task, progress=False)
-    loop = summary["step_time_s"]
-    wait = summary["input_share"] * loop
-    rec.update(
         loop_steps=steps,
         loop_step_s=round(loop, 4),
         loop_samples_per_s=round(summary["samples_per_s"], 2),
@@ -184,6 +187,7 @@ def measure(name: str, steps: int, repeats: int, overrides: list[str], dev: int)
         input_wait_s=round(wait, 4),
         loop_overhead_s=round(loop - med["step"] - wait, 4),
     )
+    holder.clear()
     if dev > 0:
         rec.update(_validation(name, overrides, cache, dev, params))
         if rec.get("validation_s_per_step") is not None:

@@ -256,7 +256,7 @@ MUTATIONS = [
     Mutation(
         "capacity_ignores_current",
         "waymax_lite/io/_common.py",
-        "    klass = np.where(is_sdc, 0, np.where(priority, 1, np.where(now_valid, 2, 3)))",
+        "    klass = np.where(is_sdc, 0, np.where(priority, 1, np.where(now_valid, 2, 3)))",  # noqa: E501
         "    klass = np.where(is_sdc, 0, np.where(priority, 1, 2))",
         (WL + "test_fidelity.py",),
         k="capacity",
