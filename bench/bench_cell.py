@@ -14,7 +14,7 @@ its work and scaled:
 - evaluation: `evaluate.evaluate_carplan` on `--time-scenes` dev scenes per
   agent mode (compile excluded, counted once), scaled to `--val-scenes`.
 
-    python bench/bench_cell.py --config cpu [--ref db214f2]
+    python bench/bench_cell.py --config cpu [--ref REV]
 
 Prints one JSON object (machine, versions, load average; with `--ref`, the same
 projection for that revision, measured in the same invocation, and the ratio).

@@ -22,7 +22,7 @@ For each preset, on one fixed batch of synthetic store samples:
 in a temporary directory, its own code imported) in the same invocation, the
 two alternating `--rounds` times, and prints the ratios (this / REV):
 
-    python bench/bench_train.py --configs cpu --ref db214f2
+    python bench/bench_train.py --configs cpu --ref REV
 
 Prints one JSON object with the machine, versions and load average.
 """
