@@ -48,6 +48,11 @@ def _norm(v: np.ndarray) -> np.ndarray:
     return np.sqrt(x * x + y * y)
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`(...)` dot products of `(..., 2)` vectors, bit for bit `np.sum(a * b, -1)`."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
 def _arc(xy: np.ndarray) -> np.ndarray:
     seg = _norm(np.diff(xy, axis=0))
     return np.concatenate([[0.0], np.cumsum(seg)])
@@ -59,8 +64,8 @@ def _project(xy: np.ndarray, p: np.ndarray) -> tuple[float, float, float]:
         return float(_norm(xy[0] - p)), 0.0, 0.0
     a, b = xy[:-1], xy[1:]
     ab = b - a
-    ll = np.maximum(np.sum(ab**2, -1), 1e-12)
-    u = np.clip(np.sum((p - a) * ab, -1) / ll, 0.0, 1.0)
+    ll = np.maximum(_dot(ab, ab), 1e-12)
+    u = np.clip(_dot(p - a, ab) / ll, 0.0, 1.0)
     proj = a + u[:, None] * ab
     d = _norm(proj - p)
     i = int(np.argmin(d))
@@ -219,8 +224,8 @@ def _project_lanes(
     k = np.flatnonzero(own & (off <= reach + 1.0))
     lane_of = np.repeat(np.arange(num_lanes), lanes.count)[k]
     a, ab = xy[k], ab_all[k]
-    ll = np.maximum(np.sum(ab**2, -1), 1e-12)
-    u = np.clip(np.sum((p - a) * ab, -1) / ll, 0.0, 1.0)
+    ll = np.maximum(_dot(ab, ab), 1e-12)
+    u = np.clip(_dot(p - a, ab) / ll, 0.0, 1.0)
     proj = a + u[:, None] * ab
     d = _norm(proj - p)
     best = np.full(num_lanes, np.inf)
