@@ -27,7 +27,7 @@ checkout of the project the same way, alternating child processes with this one
 
   python bench/bench_input.py --shards 200 --workers 1 2
   python bench/bench_input.py --mode prefetcher --batches 10 --delay 0.05 --work 0.1
-  python bench/bench_input.py --mode samples --batch 32 --ref ../ref_checkout
+  python bench/bench_input.py --mode samples --batch 32 --repeats 3 --ref ../other
 """
 
 from __future__ import annotations
