@@ -4,7 +4,8 @@ Trained checkpoints and sample-store contents depend on every bit of these
 arrays, so faster code must reproduce them exactly:
 
 * end to end: digests (sha256 of dtype, shape and bytes) of the outputs on the
-  two real WOMD scenes, synthetic scenes (with their `sdc_paths` and without, so
+  two real WOMD scenes (as the readers load them: yaws wrapped in float32),
+  synthetic scenes (with their `sdc_paths` and without, so
   that the lane graph builds their lines) and hand-built scenes, as produced by
   the reference implementation with this suite's XLA settings (tests/conftest.py:
   CPU, most optimisations off) and the pinned jax / numpy. Another jax, numpy or
@@ -75,10 +76,10 @@ _EXPECTED = {
     "cpu/synthetic_lane_graph/2/map_polylines": "e4a2bb6477569849caa4",
     "cpu/synthetic_lane_graph/2/reference_lines": "32146a6aa60cf7a3d705",
     "cpu/synthetic_lane_graph/2/targets": "ffea7aebebcc68133ed8",
-    "cpu/womd/0/features": "e8ee3f35aff0364fbf68",
+    "cpu/womd/0/features": "b7249808dac4a034c6cc",
     "cpu/womd/0/map_polylines": "c4042a1298b1b58425f5",
     "cpu/womd/0/reference_lines": "51e9e4cb40bbc6359f88",
-    "cpu/womd/0/targets": "d9d6637e340efcbedc69",
+    "cpu/womd/0/targets": "f68f447bf8a0c0b8103a",
     "cpu/womd/1/features": "61ea69207b26cb9e1c0c",
     "cpu/womd/1/map_polylines": "e381d17bc1275c195dc4",
     "cpu/womd/1/reference_lines": "008baac293c5bade21e5",
@@ -122,7 +123,7 @@ _EXPECTED = {
     "tiny/womd/0/features": "0024ab9e06f8342933ff",
     "tiny/womd/0/map_polylines": "3ffab46198e8978e82ce",
     "tiny/womd/0/reference_lines": "6bfb40c9790e5a5cd7bb",
-    "tiny/womd/0/targets": "e45105b4caccfeb58c68",
+    "tiny/womd/0/targets": "a71279d64fb7f434a7ef",
     "tiny/womd/1/features": "1cd528c657a1c1c4aa12",
     "tiny/womd/1/map_polylines": "8fdaf4236b6afdf26a83",
     "tiny/womd/1/reference_lines": "e15f2cca5a10a643b801",
