@@ -6,8 +6,9 @@ scenes, and two closed-loop evaluations (reactive, non-reactive) of the selected
 policy on `--val-scenes` scenes. Each part is timed here on a small sample of
 its work and scaled:
 
-- store: `data.write_sample_store` of `--store-scenes` episodes with 2 writer
-  processes (start-up included), scaled to `--store-samples` samples;
+- store: `--store-scenes` episodes simulated and turned into samples as a store
+  writer does (after a warm-up), per core, shared by 2 writers, scaled to
+  `--store-samples` samples (the writers' start-up not included);
 - training: the real loop (`bench_train.measure`: compile, then steady steps);
 - dev validation: the training's closed-loop validator on `--time-scenes` dev
   scenes (after its compile), scaled to `--dev-scenes`;
@@ -27,7 +28,6 @@ import json
 import os
 import pathlib
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
@@ -36,28 +36,33 @@ import bench_train  # noqa: E402
 
 
 def _store_seconds_per_sample(cfg, scenes: int, workers: int) -> dict:
+    """Steady-state store cost per sample on `workers` cores: episodes simulated
+    in lockstep and their samples built, as a store writer process does, after
+    one warm-up episode (a writer compiles the features program once)."""
     from carplan_jax import data  # noqa: PLC0415
+    from waymax_lite import synthetic  # noqa: PLC0415
 
-    with tempfile.TemporaryDirectory(prefix="bench_cell_store_") as d:
-        per_shard = max(1, scenes // workers)
-        t0 = time.perf_counter()
-        store = data.write_sample_store(
-            d,
-            # Half the windows of `workers` shards: about `workers` shards written.
-            per_shard * workers * 4,
-            cfg.features,
-            scenes_per_shard=per_shard,
-            num_workers=workers,
-            progress=False,
-            first_scene=data.HOLDOUT_SIZE + 5_000_000,
-        )
-        seconds = time.perf_counter() - t0
-        # Every written window counts (the store exposes only those asked for).
-        n = sum(
-            json.loads(m.read_text())["count"]
-            for m in pathlib.Path(store.root).glob("shard-*/meta.json")
-        )
-    return {"store_samples_timed": n, "store_s_per_sample": seconds / max(n, 1)}
+    builder = data.SampleBuilder(cfg.features, fixed_chunk=True)
+    syn = synthetic.SyntheticConfig()
+    first = data.HOLDOUT_SIZE + 5_000_000
+
+    def episodes(lo: int, hi: int) -> int:
+        flats = []
+        for res in synthetic.generate_windows_batch(
+            data.TRAIN_SPLIT, range(lo, hi), syn, 8, 10
+        ):
+            flats.extend(f for f, _ in res)
+        builder([synthetic.state_from_flat(f) for f in flats])
+        return len(flats)
+
+    episodes(first, first + 1)
+    t0 = time.perf_counter()
+    n = episodes(first + 1, first + 1 + scenes)
+    seconds = time.perf_counter() - t0
+    return {
+        "store_samples_timed": n,
+        "store_s_per_sample": seconds / max(n, 1) / workers,
+    }
 
 
 def _eval_seconds_per_scene(cfg, params, scenes: int, agents: str) -> dict:
