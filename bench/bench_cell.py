@@ -87,14 +87,15 @@ def measure(args) -> dict:
     import jax  # noqa: PLC0415
 
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import task as task_lib  # noqa: PLC0415
+    from carplan_jax import policy  # noqa: PLC0415
 
     cfg = _config.load_config(args.config, args.overrides)
     rec = bench_train.measure(
         args.config, args.loop_steps, 3, args.overrides, args.time_scenes
     )
     rec.update(_store_seconds_per_sample(cfg, args.store_scenes, 2))
-    params = task_lib.make_task(cfg).init_params(jax.random.key(0))
+    # Untrained policy params: the rollout costs the same (no task, so no store).
+    params = {"policy": policy.init(jax.random.key(0), cfg)}
     for agents in ("idm", "log"):
         rec.update(_eval_seconds_per_scene(cfg, params, args.time_scenes, agents))
     per_val = rec["closed_loop_validation_s"] / cfg.train.closed_loop_scenes
