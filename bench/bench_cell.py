@@ -13,7 +13,8 @@ its work and scaled:
 - dev validation: the training's closed-loop validator on `--time-scenes` dev
   scenes (after its compile), scaled to `--dev-scenes`;
 - evaluation: `evaluate.evaluate_carplan` on `--time-scenes` dev scenes per
-  agent mode (compile excluded, counted once), scaled to `--val-scenes`.
+  agent mode, timed on its second call (the first compiles, counted once),
+  scaled to `--val-scenes`.
 
     python bench/bench_cell.py --config cpu [--ref REV]
 
@@ -74,8 +75,9 @@ def _eval_seconds_per_scene(cfg, params, scenes: int, agents: str) -> dict:
     states = list(wl_cli.iter_scenarios("synthetic-dev", scenes))
     policy = jax.device_get(params["policy"])
     kw = dict(agents=agents, progress=False, total=len(states))
+    # The warm-up runs the same batch shapes as the timed call (compiles once).
     t0 = time.perf_counter()
-    evaluate.evaluate_carplan(policy, cfg, states[:1], **{**kw, "total": 1})
+    evaluate.evaluate_carplan(policy, cfg, states, **kw)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
     evaluate.evaluate_carplan(policy, cfg, states, **kw)
