@@ -48,7 +48,7 @@ CJ = "tests/carplan_jax/"
 WL = "tests/waymax_lite/"
 
 MUTATIONS = [
-    # --- the three from issue 14 -------------------------------------------------
+    # --- map, DPE and routing paths -------------------------------------------
     Mutation(
         "route_flat_weights",
         "carplan_jax/model/moe.py",

@@ -369,6 +369,8 @@ def adopt_run(
         saved = train.config_to_dict(_config.from_dict(saved, type(cfg)))
     except (TypeError, ValueError) as err:
         raise ValueError(f"cannot adopt {source}: its config.json: {err}") from err
+    # The preset's name is a label (a renamed preset version trains the same).
+    saved["name"] = cfg.name
     diffs = train.config_differences(saved, train.config_to_dict(cfg))
     if diffs:
         lines = "\n".join(f"  {k}: run {a!r} != cell {b!r}" for k, a, b in diffs)

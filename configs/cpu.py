@@ -13,53 +13,17 @@ experts top-2 plus 1 shared, 16 agents, 64 map pieces of 20 points (they reach
 about 80 m along the route, the length of an 8 s plan), 3 reference lines.
 """
 
+import dataclasses
+
 from carplan_jax import config as _config
+from configs import cpu_v1
 
 
 def get_config() -> _config.ExperimentConfig:
-    return _config.ExperimentConfig(
+    v1 = cpu_v1.get_config()
+    return dataclasses.replace(
+        v1,
         name="cpu",
-        model=_config.ModelConfig(
-            dim=64,
-            num_heads=4,
-            encoder_layers=2,
-            decoder_layers=3,
-            num_modes=6,
-            fourier_bands=16,
-            num_experts=8,
-            top_k=2,
-            num_shared_experts=1,
-            expert_hidden=64,
-            use_aux_prediction=True,
-            route_embedding=True,
-            router_norm=True,
-            traj_smoothing=2.0,
-            dense_swiglu_hidden=128,
-            drop_path=0.1,
-            points_hidden=32,
-            points_fill_padding=True,
-        ),
-        features=_config.FeatureConfig(
-            num_agents=16,
-            num_polylines=64,
-            points_per_polyline=20,
-            max_map_pieces=1024,
-            num_edge_points=256,
-            num_ref_lines=3,
-            ref_points=40,
-            ref_spacing=3.0,
-        ),
-        augment=_config.AugmentConfig(perturb_prob=0.5),
-        optim=_config.OptimConfig(learning_rate=1e-3, warmup_steps=200, flat=True),
-        # 200,000 distinct samples (8 windows per episode), written once by 2
-        # processes; checkpoints chosen by closed-loop AR on 256 dev scenes.
-        train=_config.TrainConfig(
-            batch_size=32,
-            num_steps=5000,
-            log_every=50,
-            train_samples=200_000,
-            num_workers=2,
-            closed_loop_every=500,
-            closed_loop_scenes=256,
-        ),
+        model=dataclasses.replace(v1.model, points_hidden=32, points_fill_padding=True),
+        optim=dataclasses.replace(v1.optim, flat=True),
     )

@@ -1,4 +1,4 @@
-"""Issue 3 item 6: checks of the generated data with the waymax_lite metrics."""
+"""Checks of the generated data with the waymax_lite metrics."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""Writing generated splits as shards and reading them back (issue 3 item 7)."""
+"""Writing generated splits as shards and reading them back."""
 
 import os
 

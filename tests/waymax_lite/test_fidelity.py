@@ -1,4 +1,4 @@
-"""Fidelity to Waymax (issue 9): object sizes, end-of-log IDM, constant-velocity
+"""Fidelity to Waymax: object sizes, end-of-log IDM, constant-velocity
 SDC, the t = 0 overlap exclusion, the compat switch, capacity selection and the
 readers' value checks, each on a hand-built case with a known answer."""
 
