@@ -1,9 +1,12 @@
 """The shipped checkpoints plan as they did when they were trained.
 
 Golden plans (the selected trajectory and every mode's logit) of both shipped
-checkpoints on two hand-built scenes are stored in `golden/shipped_plans.npz`;
-a change of the model code, of a config default or of the features that moves
-them fails here. Regenerate only for a deliberate change of behaviour:
+checkpoints on two hand-built scenes are stored in `golden/shipped_plans.npz`,
+and the closed-loop drive of `carplan_cpu` on two synthetic-val scenes
+(reactive agents: the SDC's trajectory and its per-step metrics) in
+`golden/shipped_rollouts.npz`; a change of the model code, of a config default,
+of the features or of the rollout that moves them fails here. Regenerate only
+for a deliberate change of behaviour:
 
     python tests/carplan_jax/test_shipped_checkpoints.py --write
 """
@@ -22,9 +25,11 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 import scenes  # noqa: E402
 
 from carplan_jax import evaluate, features, policy, reference_lines  # noqa: E402
+from waymax_lite import rollout, synthetic  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 GOLDEN = pathlib.Path(__file__).parent / "golden" / "shipped_plans.npz"
+GOLDEN_ROLLOUTS = pathlib.Path(__file__).parent / "golden" / "shipped_rollouts.npz"
 CHECKPOINTS = ("carplan_cpu", "baseline_cpu")
 SCENES = {"straight": {}, "rotated": {"yaw": 0.7, "offset": (30.0, -12.0)}}
 
@@ -46,6 +51,37 @@ def shipped_plans() -> dict[str, np.ndarray]:
     return out
 
 
+def shipped_rollouts() -> dict[str, np.ndarray]:
+    """carplan_cpu closed loop (reactive agents) on 2 synthetic-val scenes.
+
+    `{'sdc_trajectory': (2, T, 3) x, y, yaw; 'overlap' | 'offroad' | 'progress':
+    (2, S)}` of one batched rollout.
+    """
+    params, cfg = evaluate.load_checkpoint(ROOT / "checkpoints" / "carplan_cpu")
+    states = [synthetic.generate_scenario("synthetic-val", k)[0] for k in range(2)]
+    inputs = [evaluate.scenario_inputs(s, cfg) for s in states]
+    stack = lambda *xs: np.stack([np.asarray(x) for x in xs])  # noqa: E731
+    run = rollout.make_batched_rollout(
+        evaluate.carplan_actor(cfg),
+        rollout.RolloutConfig(agents="idm"),
+        params_in_axes=(None, 0),
+    )
+    out = run(
+        (params, jax.tree.map(stack, *inputs)),
+        jax.tree.map(stack, *states),
+        jax.random.split(jax.random.key(0), 2),
+    )
+    sim = out.final_state.sim_trajectory
+    sdc = np.asarray(out.final_state.object_metadata.is_sdc)
+    pick = lambda x: np.asarray(x)[sdc]  # noqa: E731  (2, T) per scene
+    return {
+        "sdc_trajectory": np.stack([pick(sim.x), pick(sim.y), pick(sim.yaw)], -1),
+        "overlap": np.asarray(out.metrics.overlap),
+        "offroad": np.asarray(out.metrics.offroad),
+        "progress": np.asarray(out.metrics.progress),
+    }
+
+
 @pytest.fixture(scope="module")
 def plans():
     return shipped_plans()
@@ -63,8 +99,20 @@ def test_the_shipped_checkpoints_plan_as_trained(plans):
             assert int(np.argmax(got)) == int(np.argmax(want)), key
 
 
+def test_the_shipped_checkpoint_drives_as_trained():
+    golden = dict(np.load(GOLDEN_ROLLOUTS))
+    got = shipped_rollouts()
+    assert sorted(got) == sorted(golden)
+    for key, want in golden.items():
+        if want.dtype == bool:
+            np.testing.assert_array_equal(got[key], want, err_msg=key)
+        else:  # 80 closed-loop steps may amplify a CPU's rounding a little
+            np.testing.assert_allclose(got[key], want, rtol=0, atol=1e-3, err_msg=key)
+
+
 if __name__ == "__main__":
     if "--write" in sys.argv:
         GOLDEN.parent.mkdir(exist_ok=True)
         np.savez_compressed(GOLDEN, **shipped_plans())
-        print(f"wrote {GOLDEN}")
+        np.savez_compressed(GOLDEN_ROLLOUTS, **shipped_rollouts())
+        print(f"wrote {GOLDEN} and {GOLDEN_ROLLOUTS}")
