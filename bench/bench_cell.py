@@ -12,7 +12,7 @@ its work and scaled:
 - training: the real loop (`bench_train.measure`: compile, then steady steps);
 - dev validation: the training's closed-loop validator on `--time-scenes` dev
   scenes (after its compile), scaled to `--dev-scenes`;
-- evaluation: `evaluate.evaluate_carplan` on `--time-scenes` dev scenes per
+- evaluation: `evaluation.evaluate_carplan` on `--time-scenes` dev scenes per
   agent mode, timed on its second call (the first compiles, counted once),
   scaled to `--val-scenes`.
 
@@ -69,7 +69,7 @@ def _store_seconds_per_sample(cfg, scenes: int, workers: int) -> dict:
 def _eval_seconds_per_scene(cfg, params, scenes: int, agents: str) -> dict:
     import jax  # noqa: PLC0415
 
-    from carplan_jax import evaluate  # noqa: PLC0415
+    from carplan_jax import evaluation  # noqa: PLC0415
     from waymax_lite import cli as wl_cli  # noqa: PLC0415
 
     states = list(wl_cli.iter_scenarios("synthetic-dev", scenes))
@@ -77,10 +77,10 @@ def _eval_seconds_per_scene(cfg, params, scenes: int, agents: str) -> dict:
     kw = dict(agents=agents, progress=False, total=len(states))
     # The warm-up runs the same batch shapes as the timed call (compiles once).
     t0 = time.perf_counter()
-    evaluate.evaluate_carplan(policy, cfg, states, **kw)
+    evaluation.evaluate_carplan(policy, cfg, states, **kw)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    evaluate.evaluate_carplan(policy, cfg, states, **kw)
+    evaluation.evaluate_carplan(policy, cfg, states, **kw)
     per_scene = (time.perf_counter() - t0) / len(states)
     return {f"eval_{agents}_s_per_scene": per_scene, f"eval_{agents}_first_s": first}
 

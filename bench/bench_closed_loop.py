@@ -35,7 +35,8 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from carplan_jax import config as _config  # noqa: E402
-from carplan_jax import evaluate, policy, postprocess  # noqa: E402
+from carplan_jax import evaluation, policy  # noqa: E402
+from carplan_jax.evaluation import postprocess  # noqa: E402
 from waymax_lite import rollout, synthetic  # noqa: E402
 
 
@@ -46,7 +47,7 @@ def bench(cfg_name, batch, scenes, inputs, repeats, agents, post_process=None):
     if post_process is not None and post_process.agent_forecast == "predicted":
         if full["predictor"]:  # the forecasts' cost is part of the post-processing's
             params = {"policy": full["policy"], "predictor": full["predictor"]}
-    actor = evaluate.carplan_actor(cfg, replan_every=1, post_process=post_process)
+    actor = evaluation.carplan_actor(cfg, replan_every=1, post_process=post_process)
     rcfg = rollout.RolloutConfig(agents=agents)
     fn = rollout.make_batched_rollout(actor, rcfg, params_in_axes=(None, 0))
     pick = [i % len(scenes) for i in range(batch)]
@@ -122,7 +123,7 @@ def main(argv=None):
     edges = args.post_process
     inputs = {
         name: [
-            evaluate.scenario_inputs(s, _config.load_config(name), road_edges=edges)
+            evaluation.scenario_inputs(s, _config.load_config(name), road_edges=edges)
             for s in scenes
         ]
         for name in args.configs

@@ -1,6 +1,6 @@
 """Input-pipeline benchmark, JSON out.
 
-`--mode stream` (default): the streaming input (`carplan_jax.stream`) on the real
+`--mode stream` (default): the streaming input (`carplan_jax.data.stream`) on the real
 WOMD records of ../shared/data/womd tiled to a large glob written by the
 benchmark itself (`--shards` files of `--per-shard` records, tf.Example and
 Scenario alternating):
@@ -118,7 +118,7 @@ def decode_rate(repeats: int) -> dict:
 def child(args) -> dict:
     """One stream configuration in this (fresh) process; peak memory included."""
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import stream  # noqa: PLC0415
+    from carplan_jax.data import stream  # noqa: PLC0415
 
     workers = args.workers[0]
     fc = _config.load_config(args.config).features
@@ -163,7 +163,7 @@ def _peak_rss_mb(pid: int) -> float:
 def cached_rate(glob: str, a) -> dict:
     """The feature cache: build time, bytes per sample, samples/s read from it."""
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import stream  # noqa: PLC0415
+    from carplan_jax.data import stream  # noqa: PLC0415
 
     fc = _config.load_config(a.config).features
     spec = stream.StreamSpec(tuple(data.expand_paths(glob)), "womd", buffer=a.buffer)
@@ -237,7 +237,7 @@ def sample_cost(a) -> dict:
     import jax  # noqa: PLC0415
 
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import reference_lines  # noqa: PLC0415
+    from carplan_jax.features import reference_lines  # noqa: PLC0415
 
     fc = _config.load_config(a.config).features
     builder = data.SampleBuilder(fc, chunk=a.batch, fixed_chunk=True)
@@ -324,7 +324,7 @@ def samples(a) -> dict:
 
     import jax  # noqa: PLC0415
 
-    from carplan_jax import provenance  # noqa: PLC0415
+    from carplan_jax.training import provenance  # noqa: PLC0415
 
     trees = {"this": ROOT}
     if a.ref:

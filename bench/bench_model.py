@@ -21,7 +21,7 @@ import platform
 import jax
 
 from carplan_jax import config as _config
-from carplan_jax import cost
+from carplan_jax.evaluation import cost
 
 VARIANTS = {
     "baseline": ["model.use_dpe=false", "model.use_sse=false"],

@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, src in srcs.items():  # alternately: same conditions
             runs[name].append(time_tiny_start(src, args.steps))
     # Imported after the timed runs: this process stays light while they run.
-    from carplan_jax.provenance import cpu_model  # noqa: PLC0415
+    from carplan_jax.training.provenance import cpu_model  # noqa: PLC0415
 
     out: dict[str, object] = {
         "machine": cpu_model(),

@@ -181,7 +181,7 @@ def _machine(load_before) -> dict:
     import scipy  # noqa: PLC0415
 
     try:
-        from carplan_jax import provenance  # noqa: PLC0415
+        from carplan_jax.training import provenance  # noqa: PLC0415
 
         cpu = provenance.cpu_model()
     except ImportError:

@@ -10,7 +10,7 @@ For each preset, on one fixed batch of synthetic store samples:
   process;
 - `step_s`: the jitted train step (gradient + clip + AdamW, state donated),
   so `update_s = step_s - grad_s` is the optimizer's share;
-- the real loop (`carplan_jax.train.train`, `--steps` steps after the first):
+- the real loop (`carplan_jax.training.train`, `--steps` steps after the first):
   `loop_step_s`, `loop_samples_per_s`, the host input wait per step
   (`input_wait_s`), and `loop_overhead_s = loop_step_s - step_s - input_wait_s`
   (dispatch, host transfer, metric fetch, logging);
@@ -87,9 +87,14 @@ def measure(name: str, steps: int, repeats: int, overrides: list[str], dev: int)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import optim, parallel, train, train_state  # noqa: PLC0415
-    from carplan_jax import task as task_lib  # noqa: PLC0415
-    from carplan_jax.train_step import jit_train_step, make_train_step  # noqa: PLC0415
+    from carplan_jax.training import loop as train  # noqa: PLC0415
+    from carplan_jax.training import (
+        optim,  # noqa: PLC0415
+        parallel,  # noqa: PLC0415
+    )
+    from carplan_jax.training import state as train_state  # noqa: PLC0415
+    from carplan_jax.training import task as task_lib  # noqa: PLC0415
+    from carplan_jax.training.step import jit_train_step, make_train_step  # noqa: PLC0415
 
     base = _config.load_config(name, overrides)
     b = base.train.batch_size
@@ -202,14 +207,14 @@ def _validation(name, overrides, cache, dev, params) -> dict:
     import jax  # noqa: PLC0415
 
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import evaluate  # noqa: PLC0415
+    from carplan_jax import evaluation  # noqa: PLC0415
 
     full = _config.load_config(name, overrides)
     tc = full.train
     if not tc.closed_loop_every or not tc.closed_loop_scenes:
         return {}
     cfg = dataclasses.replace(full, train=dataclasses.replace(tc, cache_dir=cache))
-    validator = evaluate.make_closed_loop_validator(
+    validator = evaluation.make_closed_loop_validator(
         cfg,
         dev,
         batch_size=tc.closed_loop_batch_size,
@@ -236,7 +241,7 @@ def _machine() -> dict:
     import jax  # noqa: PLC0415
 
     sys.path.insert(0, str(ROOT))
-    from carplan_jax.provenance import cpu_model  # noqa: PLC0415
+    from carplan_jax.training.provenance import cpu_model  # noqa: PLC0415
 
     return {
         "cpu": cpu_model(),

@@ -27,7 +27,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from carplan_jax import augment, evaluate, features, policy, reference_lines
+from carplan_jax import evaluation, features, policy
+from carplan_jax.features import reference_lines
+from carplan_jax.training import augment
 from waymax_lite import datatypes, synthetic
 
 DT = datatypes.DT
@@ -54,7 +56,7 @@ def main() -> None:
     ap.add_argument("--num", type=int, default=128)
     args = ap.parse_args()
 
-    params, cfg = evaluate.load_checkpoint(args.checkpoint)
+    params, cfg = evaluation.load_checkpoint(args.checkpoint)
     fc = cfg.features
     item_fn = jax.jit(lambda s, r: features.build_batch_item(s, r, fc))
     plan_fn = jax.jit(lambda p, f: policy.select(policy.plan(p, f, cfg)))

@@ -4,7 +4,7 @@ Times (median of `--repeats` after a warm-up, each stage jitted and vmapped over
 `--batch` scenes on its own):
   * `plan_s`: features + network (`policy.plan`), the plain policy's plan step;
   * `plan_and_select_s`: the same plus `postprocess.select_plan` as
-    `evaluate.carplan_actor` runs it (snapped proposals, speed proposals,
+    `evaluation.carplan_actor` runs it (snapped proposals, speed proposals,
     simulation, rule scoring);
   * `simulate_s`: `postprocess.simulate_plan` of the scored candidates alone;
   * `score_s`: `postprocess.score_rollouts` of those rollouts alone.
@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from carplan_jax import evaluate, features, policy, postprocess
+from carplan_jax import evaluation, features, policy
+from carplan_jax.evaluation import postprocess
 from waymax_lite import controller, synthetic
 
 
@@ -50,7 +51,7 @@ def main(argv=None) -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
 
-    params, cfg = evaluate.load_checkpoint(args.checkpoint)
+    params, cfg = evaluation.load_checkpoint(args.checkpoint)
     pp = postprocess.PostProcessConfig()
     ctrl = controller.ControllerConfig()
     syn = synthetic.SyntheticConfig()
@@ -58,7 +59,7 @@ def main(argv=None) -> None:
         synthetic.generate_scenario("synthetic-dev", k, syn)[0]
         for k in range(args.num_scenes)
     ]
-    inputs = [evaluate.scenario_inputs(s, cfg, road_edges=True) for s in scenes]
+    inputs = [evaluation.scenario_inputs(s, cfg, road_edges=True) for s in scenes]
     pick = [i % len(scenes) for i in range(args.batch)]
 
     def batch(items):
@@ -72,9 +73,9 @@ def main(argv=None) -> None:
         )
         return feats, policy.plan(params, feats, cfg)
 
-    def plan_and_select(state, inp):  # as evaluate.carplan_actor, no previous plan
+    def plan_and_select(state, inp):  # as evaluation.carplan_actor, no previous plan
         feats, out = plan(state, inp)
-        return evaluate.select_candidate(out, feats, state, inp, pp, ctrl)
+        return evaluation.select_candidate(out, feats, state, inp, pp, ctrl)
 
     def sdc_now(state):
         cur = jax.tree.map(lambda a: a[:, 0], state.current_sim_trajectory)

@@ -41,9 +41,9 @@ import flax.linen as nn  # noqa: E402
 
 from carplan_jax import config as _config  # noqa: E402
 from carplan_jax import policy  # noqa: E402
-from carplan_jax import task as task_lib  # noqa: E402
 from carplan_jax.model import layers  # noqa: E402
-from carplan_jax.provenance import cpu_model  # noqa: E402
+from carplan_jax.training import task as task_lib  # noqa: E402
+from carplan_jax.training.provenance import cpu_model  # noqa: E402
 
 
 class PlainPointsEncoder(layers.PointsEncoder):

@@ -1,33 +1,19 @@
 """carplan_jax: the CarPLAN motion planner in JAX/Flax.
 
-The embedding API is `policy` (`init`, `plan`, `select`, `policy`, `to_global`) over
-`config.ExperimentConfig` presets; `features` / `reference_lines` build its inputs
-from a `waymax_lite.SimulatorState`. Training (`train`, `checkpointing`, `data`) and
-closed-loop evaluation (`evaluate`, `baselines`) import orbax and are loaded on
-first use, so embedding the policy stays light.
+The embedding API: `policy` (`load`, `init`, `plan`, `select`, `policy`,
+`to_global`) over `config.ExperimentConfig` presets, and `features` (the
+policy's inputs from a `waymax_lite.SimulatorState`). Importing the package
+loads only these (no training code, no orbax): `training`, `evaluation`,
+`data`, `studies`, `cli` and `checkpointing` load on first use.
 """
 
 import importlib
 
-from carplan_jax import config, features, losses, policy, reference_lines, types
+from carplan_jax import config, features, policy, types
 from carplan_jax.config import ExperimentConfig, load_config
 from carplan_jax.types import Features, PlannerOutput
 
-_LAZY = (
-    "ablate",
-    "baselines",
-    "checkpointing",
-    "cost",
-    "data",
-    "evaluate",
-    "optim",
-    "parallel",
-    "postprocess",
-    "task",
-    "train",
-    "train_cli",
-    "train_step",
-)
+_LAZY = ("checkpointing", "cli", "data", "evaluation", "studies", "training")
 
 __all__ = [
     "ExperimentConfig",
@@ -36,9 +22,7 @@ __all__ = [
     "config",
     "features",
     "load_config",
-    "losses",
     "policy",
-    "reference_lines",
     "types",
     *_LAZY,
 ]

@@ -6,6 +6,7 @@
   traj = policy(params, state, reference_lines, config)  # state -> AV-frame plan
   out, extras = apply_net(params, features, config)     # + encoder tokens
   agents = forecast_agents(predictor_params, extras, features, config)
+  params, config = load(path)                     # an export or a run directory
 
 All work under `jax.jit`, `jax.vmap`, `jax.grad` and inside `lax.scan`; `config`
 is a frozen (hashable) dataclass, so close over it or mark it static. `features`
@@ -16,6 +17,8 @@ auxiliary predictor are not in the policy params (`init_train` adds them).
 from __future__ import annotations
 
 import functools
+import os
+import pathlib
 from typing import Any
 
 import jax
@@ -24,6 +27,7 @@ import jax.numpy as jnp
 from carplan_jax import features as _features
 from carplan_jax import types
 from carplan_jax.config import ExperimentConfig, ModelConfig
+from carplan_jax.config import serialize as _serialize
 from carplan_jax.model import carplan as _carplan
 from carplan_jax.model import disp_head as _disp_head
 from waymax_lite import datatypes, geometry
@@ -221,3 +225,38 @@ def policy(
     else:
         f = _vmap_leading(feats, nb)(state, reference_lines, map_polylines)
     return select(plan(params, f, config))
+
+
+def export_dir(path: str | os.PathLike) -> pathlib.Path:
+    """The policy export of `path`: `path` itself, or `path/policy` of a run.
+
+    Raises:
+      FileNotFoundError: naming `path` when it does not exist.
+    """
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    if (path / "policy").is_dir():
+        path = path / "policy"
+    return path
+
+
+def load(path: str | os.PathLike) -> tuple[Params, ExperimentConfig]:
+    """Policy params and config of a policy export or a training run directory.
+
+    `path` is an export (`carplan export`, a run's `policy/` or `policy_best/`,
+    `checkpoints/carplan_cpu`) or a run's workdir (its final `policy/` export).
+    The config is the one saved with the export (`config.json`), so the params'
+    shapes always match it; its model, features and loss sections are kept.
+
+    Returns:
+      `(params, config)` for `plan(params, features, config)` and `policy`.
+
+    Raises:
+      FileNotFoundError: `path` does not exist.
+      checkpointing.CheckpointError: `path` holds no readable export.
+    """
+    from carplan_jax import checkpointing  # noqa: PLC0415  (orbax, on first use)
+
+    params, cfg_dict = checkpointing.load_policy(export_dir(path))
+    return params, _serialize.from_saved(cfg_dict)

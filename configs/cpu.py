@@ -15,7 +15,7 @@ about 80 m along the route, the length of an 8 s plan), 3 reference lines.
 
 import dataclasses
 
-from carplan_jax import config as _config
+from carplan_jax.config import schema as _config
 from configs import cpu_v1
 
 

@@ -7,7 +7,7 @@ experts top-2 plus 1 shared, 16 agents, 64 map pieces of 20 points (they reach
 about 80 m along the route, the length of an 8 s plan), 3 reference lines.
 """
 
-from carplan_jax import config as _config
+from carplan_jax.config import schema as _config
 
 
 def get_config() -> _config.ExperimentConfig:

@@ -1,6 +1,6 @@
 """The paper's sizes: D = 128, 4 + 4 layers, 16 routed experts top-2, 2 shared."""
 
-from carplan_jax import config as _config
+from carplan_jax.config import schema as _config
 
 
 def get_config() -> _config.ExperimentConfig:

@@ -1,6 +1,6 @@
 """Tiny sizes for tests and CI smoke runs (compiles and runs in seconds)."""
 
-from carplan_jax import config as _config
+from carplan_jax.config import schema as _config
 
 
 def get_config() -> _config.ExperimentConfig:

@@ -120,11 +120,11 @@ def sdc_overlap(state: datatypes.SimulatorState) -> MetricResult:
 # Offroad (section 5.2)
 
 
-def _is_road_edge(rg: datatypes.RoadgraphPoints) -> jax.Array:
-    types = rg.types
-    is_edge = jnp.zeros(types.shape, bool)
+def is_road_edge(rg: datatypes.RoadgraphPoints) -> jax.Array:
+    """`(..., R)` bool: valid roadgraph samples of a road-edge type."""
+    is_edge = jnp.zeros(rg.types.shape, bool)
     for t in datatypes.ROAD_EDGE_TYPES:
-        is_edge = is_edge | (types == t)
+        is_edge = is_edge | (rg.types == t)
     return rg.valid & is_edge
 
 
@@ -163,7 +163,7 @@ def nearest_road_edge(
     Returns:
       `(signed_dist (Q,), index (Q,) int, has_edges ())`.
     """
-    cand = _is_road_edge(roadgraph)  # (R,)
+    cand = is_road_edge(roadgraph)  # (R,)
     dx = xy[:, 0:1] - roadgraph.x[None, :]
     dy = xy[:, 1:2] - roadgraph.y[None, :]
     dz = Z_STRETCH * (z[:, None] - roadgraph.z[None, :])
@@ -181,7 +181,7 @@ def nearest_road_edge(
     return jnp.where(has_edges, dist, -jnp.inf), i, has_edges
 
 
-def _corners_offroad(
+def corners_offroad(
     corners: jax.Array, z: jax.Array, roadgraph: datatypes.RoadgraphPoints
 ) -> tuple[jax.Array, jax.Array]:
     """`corners (N, 4, 2)`, `z (N,)` -> (offroad (N,) bool, has_edges ())."""
@@ -214,7 +214,7 @@ def offroad(
     """
     rg = state.roadgraph_points if roadgraph is None else roadgraph
     cur = _current(state.sim_trajectory, state.timestep)
-    value, has_edges = _corners_offroad(cur.bbox_corners, cur.z, rg)
+    value, has_edges = corners_offroad(cur.bbox_corners, cur.z, rg)
     return _result(value, has_edges)
 
 
@@ -233,7 +233,7 @@ def sdc_offroad(
     """
     cur = _current(state.sim_trajectory, state.timestep)
     sdc = _sdc_index(state)
-    value, has_edges = _corners_offroad(
+    value, has_edges = corners_offroad(
         cur.bbox_corners[sdc][None], cur.z[sdc][None], road_edges
     )
     return _result(value[0], has_edges)
@@ -283,7 +283,7 @@ def prefilter_road_edges(
         jnp.where(log_valid[:, None], dx * dx + dy * dy, jnp.inf), axis=0
     )  # (R,)
     dz = Z_STRETCH * (rg.z - z_sdc)
-    cand = _is_road_edge(rg)
+    cand = is_road_edge(rg)
     m2 = jnp.where(cand, d2_xy + dz * dz, jnp.inf)
     _, idx = jax.lax.top_k(-m2, k)
     idx = jnp.sort(idx)

@@ -235,7 +235,7 @@ def road_edge_distance(
       `(Q,)` float32 [m]; -inf without road edges.
     """
     signed, i, _ = metrics.nearest_road_edge(xy, z, roadgraph)
-    cand = metrics._is_road_edge(roadgraph)
+    cand = metrics.is_road_edge(roadgraph)
     r = roadgraph.num_points
     best = jnp.linalg.norm(xy - roadgraph.xy[i], axis=-1)
     for a, b in ((i - 1, i), (i, i + 1)):

@@ -209,7 +209,7 @@ def compact_road_edges(
     """
     rg = roadgraph
     k = -(-k // EDGE_BLOCK) * EDGE_BLOCK  # whole blocks for the edge index
-    cand = metrics._is_road_edge(rg)
+    cand = metrics.is_road_edge(rg)
     idx = jnp.nonzero(cand, size=k, fill_value=0)[0]
     prior = jnp.maximum(idx - 1, 0)
     count = jnp.sum(cand)

@@ -30,7 +30,7 @@ class RefLineEncoder(nn.Module):
 
     @nn.compact
     def __call__(self, pos, vec, valid, on_route):
-        c, s = _encoder._cos_sin(vec)
+        c, s = _encoder.cos_sin(vec)
         start = pos[..., :1, :]
         x = jnp.concatenate([pos - start, vec, c[..., None], s[..., None]], -1)
         x = jnp.where(valid[..., None], x, 0.0)

@@ -22,7 +22,7 @@ from carplan_jax.config import ModelConfig
 from carplan_jax.model import layers
 
 
-def _cos_sin(vec: jax.Array) -> tuple[jax.Array, jax.Array]:
+def cos_sin(vec: jax.Array) -> tuple[jax.Array, jax.Array]:
     norm = jnp.linalg.norm(vec, axis=-1)
     ok = norm > 1e-6
     safe = jnp.where(ok, norm, 1.0)
@@ -128,7 +128,7 @@ class SceneEncoder(nn.Module):
         av_tok = av_tok + type_embed(jnp.zeros(av_tok.shape[:-1], jnp.int32))
 
         # Map pieces.
-        mc, ms = _cos_sin(f.map_vec)
+        mc, ms = cos_sin(f.map_vec)
         m_in = jnp.concatenate(
             [
                 f.map_pos - f.map_center[..., None, :2],

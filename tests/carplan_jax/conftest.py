@@ -15,7 +15,7 @@ import scenes  # noqa: E402
 from carplan_jax import config as _config  # noqa: E402
 from carplan_jax import features as _features  # noqa: E402
 from carplan_jax import policy as _policy  # noqa: E402
-from carplan_jax import reference_lines as _rl  # noqa: E402
+from carplan_jax.features import reference_lines as _rl
 
 jit_item = jax.jit(_features.build_batch_item, static_argnums=2)
 

@@ -12,7 +12,9 @@ import jax
 import numpy as np
 import pytest
 
-from carplan_jax import ablate, config, train
+from carplan_jax import config, evaluation
+from carplan_jax.studies import ablate
+from carplan_jax.training import loop as train
 
 
 def test_paired_bootstrap_known_differences():
@@ -318,10 +320,10 @@ def test_tiny_study_trains_two_variants_writes_table_and_resumes(tmp_path, monke
     def boom(*a, **k):
         raise AssertionError("recomputed a finished run")
 
-    from carplan_jax import cost, evaluate
+    from carplan_jax.evaluation import cost
 
     monkeypatch.setattr(train, "train", boom)
-    monkeypatch.setattr(evaluate, "evaluate_carplan", boom)
+    monkeypatch.setattr(evaluation, "evaluate_carplan", boom)
     monkeypatch.setattr(cost, "policy_cost", boom)
     again = ablate.run_ablation("A", work, **_study_kwargs(tmp_path))
     assert json.dumps(again["modes"], sort_keys=True) == json.dumps(

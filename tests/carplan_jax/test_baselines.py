@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from carplan_jax import baselines
+from carplan_jax.evaluation import baselines
 from waymax_lite import datatypes, rollout
 
 

@@ -9,7 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from carplan_jax import checkpointing, optim, train_state
+from carplan_jax import checkpointing
+from carplan_jax.training import optim
+from carplan_jax.training import state as train_state
 
 
 def _init(width: int = 4):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from carplan_jax import data
+from carplan_jax.data import prefetch
 
 
 def test_endless_indices_are_fresh_and_pure():
@@ -137,7 +138,7 @@ def test_prefetcher_measures_producer_time(monkeypatch):
     # A fake clock that only the source advances (1 s per batch): the figures
     # are exact, whatever the machine's load (real timings: bench/bench_input.py).
     clock = [0.0]
-    monkeypatch.setattr(data.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(prefetch.time, "perf_counter", lambda: clock[0])
 
     def slow():
         for i in range(3):
@@ -167,7 +168,8 @@ def test_generate_states_refuses_the_benchmark_split():
 
 def test_shard_source_builds_cached_samples_and_holds_out_eval(tmp_path):
     from carplan_jax import config as _config
-    from carplan_jax import train, types
+    from carplan_jax import types
+    from carplan_jax.training import loop as train
     from waymax_lite import io
 
     fc = _config.load_config("tiny").features
@@ -213,7 +215,7 @@ def test_shard_source_builds_cached_samples_and_holds_out_eval(tmp_path):
 
 def test_unreadable_shard_is_a_data_error(tmp_path):
     from carplan_jax import config as _config
-    from carplan_jax import train
+    from carplan_jax.training import loop as train
 
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     tc = train.TrainConfig(data_source="shards", data_path=str(tmp_path / "*.npz"))

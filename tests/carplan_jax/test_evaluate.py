@@ -8,8 +8,10 @@ import jax
 import numpy as np
 import pytest
 
-from carplan_jax import checkpointing, cli, evaluate, policy, postprocess
+from carplan_jax import checkpointing, evaluation, policy
 from carplan_jax import config as _config
+from carplan_jax.cli import main as cli
+from carplan_jax.evaluation import postprocess
 from waymax_lite import cli as wl_cli
 from waymax_lite import datatypes, results, rollout, synthetic
 
@@ -29,9 +31,9 @@ def tiny():
 
 def test_actor_in_scan_batched_equals_single(syn_scenes, tiny):
     cfg, params = tiny
-    actor = evaluate.carplan_actor(cfg, replan_every=1)
+    actor = evaluation.carplan_actor(cfg, replan_every=1)
     rcfg = rollout.RolloutConfig(agents="idm", record_actor_state=True)
-    inputs = [evaluate.scenario_inputs(s, cfg) for s in syn_scenes]
+    inputs = [evaluation.scenario_inputs(s, cfg) for s in syn_scenes]
     batched_inputs = jax.tree.map(lambda *x: np.stack(x), *inputs)
     fn = rollout.make_batched_rollout(actor, rcfg, params_in_axes=(None, 0))
     keys = jax.random.split(jax.random.key(1), 2)
@@ -136,10 +138,10 @@ def test_eval_command_writes_results_and_gif(tmp_path, tiny, capsys):
 
 def test_load_checkpoint_errors(tmp_path):
     with pytest.raises(FileNotFoundError):
-        evaluate.load_checkpoint(tmp_path / "missing")
+        evaluation.load_checkpoint(tmp_path / "missing")
     (tmp_path / "empty").mkdir()
     with pytest.raises(checkpointing.CheckpointError):
-        evaluate.load_checkpoint(tmp_path / "empty")
+        evaluation.load_checkpoint(tmp_path / "empty")
 
 
 def test_demo_on_tiny_checkpoint(tmp_path, tiny, monkeypatch, capsys):
@@ -167,9 +169,9 @@ def test_actor_without_moe_layers(syn_scenes):
         _config.load_config("tiny"), ["model.use_sse=false", "model.use_dpe=false"]
     )
     params = policy.init(jax.random.key(0), cfg)
-    actor = evaluate.carplan_actor(cfg)
+    actor = evaluation.carplan_actor(cfg)
     state = syn_scenes[0]
-    inputs = evaluate.scenario_inputs(state, cfg)
+    inputs = evaluation.scenario_inputs(state, cfg)
     out = jax.jit(
         lambda s, p: actor.select_action(
             p, s, actor.init(jax.random.key(0), s), jax.random.key(1)

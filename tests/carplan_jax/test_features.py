@@ -11,9 +11,10 @@ import pytest
 import scenes
 from conftest import jit_item as _item  # noqa: E402
 
-from carplan_jax import drivable, types
 from carplan_jax import features as F
-from carplan_jax import reference_lines as RL
+from carplan_jax import types
+from carplan_jax.features import reference_lines as RL
+from carplan_jax.training import drivable
 
 _feats = jax.jit(F.build_features, static_argnums=2)
 

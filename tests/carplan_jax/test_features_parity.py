@@ -32,8 +32,8 @@ import scenes
 
 from carplan_jax import config as C
 from carplan_jax import data
-from carplan_jax import features as F
-from carplan_jax import reference_lines as RL
+from carplan_jax.features import build as F
+from carplan_jax.features import reference_lines as RL
 from waymax_lite import geometry
 
 # ---------------------------------------------------------------------------

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from carplan_jax import losses as L
+from carplan_jax.training import losses as L
 
 
 def test_smooth_l1():

@@ -42,7 +42,8 @@ _SETS = [
 def _child(workdir: str, cache: str, out: str) -> None:
     import jax  # noqa: PLC0415
 
-    from carplan_jax import config, data, train  # noqa: PLC0415
+    from carplan_jax import config, data  # noqa: PLC0415
+    from carplan_jax.training import loop as train  # noqa: PLC0415
 
     cfg = config.load_config("tiny", [*_SETS, f"train.cache_dir={cache}"])
     summary = train.train(cfg, workdir, progress=False)

@@ -10,9 +10,9 @@ import numpy as np
 import scenes
 
 from carplan_jax import features as F
-from carplan_jax import losses as L
-from carplan_jax import reference_lines as RL
+from carplan_jax.features import reference_lines as RL
 from carplan_jax.model import moe
+from carplan_jax.training import losses as L
 
 _feats = jax.jit(F.build_features, static_argnums=2)
 

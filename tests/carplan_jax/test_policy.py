@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from carplan_jax import losses as L
 from carplan_jax import policy as P
+from carplan_jax.training import losses as L
 
 
 def _paths(tree):
@@ -30,7 +30,8 @@ def test_readme_snippet_runs(tiny_cfg):
     # The README example, on the tiny config and a hand-built scene.
     import scenes
 
-    from carplan_jax import policy, reference_lines
+    from carplan_jax import policy
+    from carplan_jax.features import reference_lines
 
     cfg = tiny_cfg
     state = scenes.make_scene()  # any unbatched waymax_lite SimulatorState

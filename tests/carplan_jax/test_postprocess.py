@@ -15,7 +15,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).parents[1] / "waymax_lite"))
 
 from _scenes import straight_road_scene  # noqa: E402
 
-from carplan_jax import postprocess  # noqa: E402
+from carplan_jax.evaluation import postprocess
 from waymax_lite import controller, datatypes, metrics, simulator  # noqa: E402
 
 H = 80

@@ -10,8 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from carplan_jax import augment, config, drivable, features, losses, policy, types
+from carplan_jax import config, features, policy, types
+from carplan_jax.features import build as feature_build
 from carplan_jax.model import moe
+from carplan_jax.training import augment, drivable, losses
 from waymax_lite import datatypes
 
 DT = datatypes.DT
@@ -259,10 +261,12 @@ def test_pieces_on_route_marks_the_route_lane_not_the_opposite_one():
         [[10.0, 0.3, 0.0], [10.0, 0.0, np.pi], [10.0, 3.5, 0.0], [40.0, -0.5, 0.1]]
     )
     is_lane = jnp.array([True, True, True, False])
-    got = features._pieces_on_route(center, is_lane, paths, jnp.asarray(line)[None])
+    got = feature_build._pieces_on_route(
+        center, is_lane, paths, jnp.asarray(line)[None]
+    )
     np.testing.assert_array_equal(np.asarray(got), [True, False, False, False])
     off = paths.replace(on_route=np.zeros((1, 1), bool))
-    got = features._pieces_on_route(center, is_lane, off, jnp.asarray(line)[None])
+    got = feature_build._pieces_on_route(center, is_lane, off, jnp.asarray(line)[None])
     assert not np.asarray(got).any()
 
 
@@ -276,7 +280,7 @@ def test_crop_does_not_jump_to_a_later_lap_of_a_looping_route():
     ahead = np.stack([np.linspace(0, 60, 61), np.full(61, -0.5)], -1)[1:]
     xy = np.concatenate([back, loop, ahead]).astype(np.float32)
     valid = np.ones(len(xy), bool)
-    pts, _, ok, offset = features._resample_line(
+    pts, _, ok, offset = feature_build._resample_line(
         jnp.asarray(xy), jnp.asarray(valid), 10, 1.0
     )
     pts = np.asarray(pts)

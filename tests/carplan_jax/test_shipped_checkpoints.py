@@ -24,7 +24,8 @@ sys.path.insert(0, str(pathlib.Path(__file__).parent))
 
 import scenes  # noqa: E402
 
-from carplan_jax import evaluate, features, policy, reference_lines  # noqa: E402
+from carplan_jax import evaluation, features, policy
+from carplan_jax.features import reference_lines
 from waymax_lite import rollout, synthetic  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
@@ -38,7 +39,7 @@ def shipped_plans() -> dict[str, np.ndarray]:
     """`{f'{checkpoint}/{scene}/{trajectory|logits}': array}` of the plans."""
     out = {}
     for name in CHECKPOINTS:
-        params, cfg = evaluate.load_checkpoint(ROOT / "checkpoints" / name)
+        params, cfg = evaluation.load_checkpoint(ROOT / "checkpoints" / name)
         plan = jax.jit(lambda p, f, cfg=cfg: policy.plan(p, f, cfg))
         for scene_name, kwargs in SCENES.items():
             state = scenes.make_scene(**kwargs)
@@ -57,12 +58,12 @@ def shipped_rollouts() -> dict[str, np.ndarray]:
     `{'sdc_trajectory': (2, T, 3) x, y, yaw; 'overlap' | 'offroad' | 'progress':
     (2, S)}` of one batched rollout.
     """
-    params, cfg = evaluate.load_checkpoint(ROOT / "checkpoints" / "carplan_cpu")
+    params, cfg = evaluation.load_checkpoint(ROOT / "checkpoints" / "carplan_cpu")
     states = [synthetic.generate_scenario("synthetic-val", k)[0] for k in range(2)]
-    inputs = [evaluate.scenario_inputs(s, cfg) for s in states]
+    inputs = [evaluation.scenario_inputs(s, cfg) for s in states]
     stack = lambda *xs: np.stack([np.asarray(x) for x in xs])  # noqa: E731
     run = rollout.make_batched_rollout(
-        evaluate.carplan_actor(cfg),
+        evaluation.carplan_actor(cfg),
         rollout.RolloutConfig(agents="idm"),
         params_in_axes=(None, 0),
     )

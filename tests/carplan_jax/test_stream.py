@@ -1,4 +1,4 @@
-"""The streaming input (`carplan_jax.stream`): order, resume, hosts, real WOMD."""
+"""The streaming input (`carplan_jax.data.stream`): order, resume, hosts, real WOMD."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from carplan_jax import config as _config
-from carplan_jax import data, stream
+from carplan_jax import data
+from carplan_jax.data import stream
 from waymax_lite import io
 
 
@@ -205,7 +206,7 @@ def test_a_corrupt_file_in_the_glob_is_named_before_training(
 
 
 def test_shard_stream_through_make_run_data_holds_out_and_splits_hosts(tmp_path):
-    from carplan_jax import train
+    from carplan_jax.training import loop as train
 
     fc = _config.load_config("tiny").features
     states = data.generate_states([data.HOLDOUT_SIZE + i for i in range(6)])
@@ -251,7 +252,7 @@ def test_shard_stream_through_make_run_data_holds_out_and_splits_hosts(tmp_path)
 
 
 def test_stream_needs_a_file_source():
-    from carplan_jax import train
+    from carplan_jax.training import loop as train
 
     with pytest.raises(ValueError, match="stream needs data_source"):
         train.TrainConfig(stream=True)

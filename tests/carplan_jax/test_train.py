@@ -21,20 +21,14 @@ import numpy as np
 import optax
 import pytest
 
-from carplan_jax import (
-    checkpointing,
-    data,
-    optim,
-    parallel,
-    provenance,
-    train,
-    train_cli,
-    train_state,
-    train_step,
-    xla_options,
-)
+from carplan_jax import checkpointing, data
 from carplan_jax import config as _config
-from carplan_jax import task as task_lib
+from carplan_jax.cli import train as train_cli
+from carplan_jax.training import loop as train
+from carplan_jax.training import optim, parallel, provenance, xla_options
+from carplan_jax.training import state as train_state
+from carplan_jax.training import step as train_step
+from carplan_jax.training import task as task_lib
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 THIS = pathlib.Path(__file__).resolve()
@@ -373,7 +367,7 @@ def test_train_loop_logs_checkpoints_validates_and_exports(tmp_path):
 def test_export_command_exports_the_selected_or_a_given_step_of_a_stopped_run(
     tmp_path, capsys
 ):
-    from carplan_jax import cli  # noqa: PLC0415
+    from carplan_jax.cli import main as cli  # noqa: PLC0415
 
     config = ToyConfig()
     run = tmp_path / "run"

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from carplan_jax import config as C
-from carplan_jax import losses as L
 from carplan_jax import policy as P
-from carplan_jax import task, types
+from carplan_jax import types
 from carplan_jax.model import layers, moe
+from carplan_jax.training import losses as L
+from carplan_jax.training import task
 
 # ------------------------------------------------------------------ MoE routing
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from carplan_jax import config as _config
-from carplan_jax import evaluate, xla_options
+from carplan_jax import evaluation
+from carplan_jax.training import xla_options
 from waymax_lite import rollout
 
 BOGUS = "xla_no_such_option_for_this_test"
@@ -64,12 +65,12 @@ def test_fast_compile_reaches_the_closed_loop_rollout(xla_optimized, monkeypatch
         return lambda *a: None
 
     monkeypatch.setattr(rollout, "make_batched_rollout", spy)
-    dev = evaluate.DevSet(states=None, inputs=None, intention=np.zeros(2, np.int32))
+    dev = evaluation.DevSet(states=None, inputs=None, intention=np.zeros(2, np.int32))
     fast = xla_options.compiler_options(True)
     assert fast
     for name, want in (("tiny", fast), ("cpu", None)):
         cfg = _config.load_config(name)
-        evaluate.ClosedLoopValidator(cfg, dev)
+        evaluation.ClosedLoopValidator(cfg, dev)
         assert seen[-1] == want, name
     assert _config.load_config("tiny").train.fast_compile
     assert not _config.load_config("paper").train.fast_compile

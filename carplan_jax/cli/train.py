@@ -9,7 +9,7 @@ from collections.abc import Sequence
 
 from carplan_jax import checkpointing, data
 from carplan_jax import config as _config
-from carplan_jax.train import TrainingError, train
+from carplan_jax.training.loop import TrainingError, train
 
 __all__ = ["main"]
 

@@ -722,7 +722,7 @@ def _road_edges_near_path(
 ) -> dict[str, jax.Array]:
     """The `num_edge_points` road-edge samples nearest the AV's logged path.
 
-    The drivable-area loss (`carplan_jax.drivable`) measures plans against them,
+    The drivable-area loss (`training.drivable`) measures plans against them,
     with the offroad metric's side rule: the edge direction and, at a polyline's
     corner, the previous sample's direction (`edge_dir_prev`, 0 when the previous
     array entry belongs to another polyline). A polyline's last sample takes the

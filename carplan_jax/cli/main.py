@@ -84,12 +84,12 @@ def render_episode_gif(
     Each frame draws the plan being tracked at that step and the experts the
     router chose for the selected query in every MoE layer.
     """
-    from carplan_jax import evaluate
+    from carplan_jax import evaluation
     from waymax_lite import rollout, viz
 
-    actor = evaluate.carplan_actor(config, replan_every)
+    actor = evaluation.carplan_actor(config, replan_every)
     cfg = rollout.RolloutConfig(agents=agents, record_actor_state=True)
-    inputs = evaluate.scenario_inputs(state, config)
+    inputs = evaluation.scenario_inputs(state, config)
     out = jax.jit(lambda s, p: rollout.rollout(s, actor, cfg, p))(
         state, (params, inputs)
     )
@@ -151,14 +151,14 @@ def _post_process_modes(flag: str, sets: Sequence[str] = ()) -> list:
     `sets` are `--pp-set KEY=VALUE` overrides of `PostProcessConfig` (JSON
     values: `consistency_weight=0.3`, `max_plan_accel=null`, `weights=[5,5,4]`)."""
     from carplan_jax import config as _config
-    from carplan_jax import postprocess
+    from carplan_jax.evaluation import postprocess
 
     on = _config.override(postprocess.PostProcessConfig(), sets)
     return {"off": [None], "on": [on], "both": [None, on]}[flag]
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from carplan_jax import evaluate
+    from carplan_jax import evaluation
     from waymax_lite import cli as wl_cli
     from waymax_lite import distributed
 
@@ -170,8 +170,8 @@ def run_eval(args: argparse.Namespace) -> int:
             f"checkpoint is {run_dir / 'policy_best'}",
             file=sys.stderr,
         )
-    loaded, config = evaluate.load_checkpoint(args.checkpoint, predictor=True)
-    params, predictor = evaluate.split_params(loaded)
+    loaded, config = evaluation.load_checkpoint(args.checkpoint, predictor=True)
+    params, predictor = evaluation.split_params(loaded)
     scenes = Scenes(args.data, args.num)
     if scenes.cached is not None and not scenes.cached:
         print(f"error: no scenarios in {args.data}", file=sys.stderr)
@@ -206,7 +206,7 @@ def run_eval(args: argparse.Namespace) -> int:
     carplan_result = None
     for mode in _modes(args.agents):
         for name in baselines:
-            res = evaluate.evaluate_baseline(
+            res = evaluation.evaluate_baseline(
                 name,
                 scenes,
                 config=config,
@@ -230,7 +230,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 settings["agent_forecast_used"] = forecast
                 if forecast == "predicted":
                     run_params = {"policy": params, "predictor": predictor}
-            res = evaluate.evaluate_carplan(
+            res = evaluation.evaluate_carplan(
                 run_params,
                 config,
                 scenes,
@@ -249,7 +249,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 ep = res.episodes
                 failed = np.flatnonzero((ep["OR"] > 0) | (ep["CR"] > 0))
                 picked = _Picked(scenes.pick(failed), len(res.scenario_ids))
-                fails = evaluate.failure_breakdown(
+                fails = evaluation.failure_breakdown(
                     run_params,
                     config,
                     picked,
@@ -261,7 +261,7 @@ def run_eval(args: argparse.Namespace) -> int:
                 )
                 extra["failures"] = fails
                 breakdowns.append(
-                    evaluate.failure_table(
+                    evaluation.failure_table(
                         fails, len(res.scenario_ids), _label(name, mode)
                     )
                 )
@@ -322,7 +322,7 @@ def _params_digest(params) -> str:
 
 def run_export(args: argparse.Namespace) -> int:
     """Exports a run's selected (or a given) checkpoint as a policy directory."""
-    from carplan_jax import train
+    from carplan_jax.training import loop as train
 
     workdir = pathlib.Path(args.workdir)
     try:
@@ -340,7 +340,7 @@ def run_export(args: argparse.Namespace) -> int:
 
 def run_demo(args: argparse.Namespace) -> int:
     """Train briefly (or use the shipped checkpoint), evaluate, print, write a GIF."""
-    from carplan_jax import train_cli
+    from carplan_jax.cli import train as train_cli
 
     out = pathlib.Path(args.out)
     start = time.perf_counter()
@@ -466,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--batch-size", type=int, default=16)
     demo.add_argument("--post-process", choices=["off", "on", "both"], default="both")
     demo.add_argument("--quiet", action="store_true")
-    from carplan_jax import ablate  # noqa: PLC0415 (light: numpy and waymax_lite)
+    from carplan_jax.studies import ablate  # noqa: PLC0415
 
     ablate.build_parser(
         sub.add_parser("ablate", help="ablation study: variants x seeds, one table")
@@ -478,7 +478,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the `carplan` command."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "train":
-        from carplan_jax import train_cli
+        from carplan_jax.cli import train as train_cli
 
         return train_cli.main(argv[1:])
     args = build_parser().parse_args(argv)
@@ -488,7 +488,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "export":
             return run_export(args)
         if args.command == "ablate":
-            from carplan_jax import ablate  # noqa: PLC0415
+            from carplan_jax.studies import ablate  # noqa: PLC0415
 
             return ablate.main(args)
         return run_demo(args)

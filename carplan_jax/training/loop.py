@@ -16,10 +16,11 @@ Runs of the same task in one process (a resume after `stop_after`, a repeated
 run) reuse its traced and compiled programs (`_programs`); `train.fast_compile`
 compiles them for compile speed (`xla_options`).
 
-The parts live in their own modules: the pure, jitted step in `train_step`,
-devices and sharding in `parallel`, what is trained (model, loss, data,
-validation) in `task`, the `carplan train` command in `train_cli`, the config
-schema (`TrainConfig`, `OptimConfig`) in `config`.
+The parts live in their own modules of `carplan_jax.training`: the pure, jitted
+step in `step`, devices and sharding in `parallel`, what is trained (model,
+loss, data, validation) in `task`; the `carplan train` command is
+`carplan_jax.cli.train`, the config schema (`TrainConfig`, `OptimConfig`) is
+`carplan_jax.config`.
 """
 
 from __future__ import annotations
@@ -37,18 +38,13 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from carplan_jax import (
-    checkpointing,
-    data,
-    optim,
-    parallel,
-    provenance,
-    train_state,
-    xla_options,
-)
+from carplan_jax import checkpointing, data
+from carplan_jax import config as _config
 from carplan_jax.config import TrainConfig
-from carplan_jax.task import Task, in_background, make_task
-from carplan_jax.train_step import jit_train_step, make_train_step
+from carplan_jax.training import optim, parallel, provenance, xla_options
+from carplan_jax.training import state as train_state
+from carplan_jax.training.step import jit_train_step, make_train_step
+from carplan_jax.training.task import Task, in_background, make_task
 
 __all__ = [
     "CLOSED_LOOP_SELECT",
@@ -57,8 +53,6 @@ __all__ = [
     "TrainConfig",
     "TrainingError",
     "check_resume_config",
-    "config_differences",
-    "config_to_dict",
     "export_selected_policy",
     "logged_validation",
     "make_task",
@@ -113,26 +107,6 @@ def train_config(config: Any) -> TrainConfig:
     return _coerce(getattr(config, "train", None), TrainConfig)
 
 
-def config_to_dict(config: Any) -> dict[str, Any]:
-    """JSON-ready dict of a config dataclass (tuples become lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(config)))
-
-
-def config_differences(
-    saved: dict[str, Any], current: dict[str, Any], prefix: str = ""
-) -> list[tuple[str, Any, Any]]:
-    """Dotted keys whose values differ between two config dicts."""
-    out = []
-    for key in sorted(set(saved) | set(current)):
-        a, b = saved.get(key, "<missing>"), current.get(key, "<missing>")
-        name = f"{prefix}{key}"
-        if isinstance(a, dict) and isinstance(b, dict):
-            out.extend(config_differences(a, b, name + "."))
-        elif a != b:
-            out.append((name, a, b))
-    return out
-
-
 def check_resume_config(saved: dict[str, Any], current: dict[str, Any]) -> list[str]:
     """Raises if a checkpoint's config is incompatible with the current one.
 
@@ -142,7 +116,7 @@ def check_resume_config(saved: dict[str, Any], current: dict[str, Any]) -> list[
     Raises:
       TrainingError: naming every differing key of the model/features/loss.
     """
-    diffs = config_differences(saved, current)
+    diffs = _config.differences(saved, current)
     strict = [d for d in diffs if d[0].split(".")[0] in _STRICT_SECTIONS]
     if strict:
         lines = "\n".join(
@@ -353,7 +327,7 @@ def train(
     tcfg, ocfg = train_config(config), optim_config(config)
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
-    cfg_dict = config_to_dict(config)
+    cfg_dict = _config.to_dict(config)
     mesh = parallel.make_mesh(num_devices)
     if tcfg.batch_size % mesh.size:
         raise TrainingError(

@@ -350,7 +350,6 @@ def adopt_run(
     import shutil  # noqa: PLC0415
 
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import train  # noqa: PLC0415
 
     source = pathlib.Path(source).absolute()
     run_dir = pathlib.Path(run_dir)
@@ -366,12 +365,12 @@ def adopt_run(
     # Keys added to the config since the run was trained take their defaults
     # (what that code did), as when the run is loaded.
     try:
-        saved = train.config_to_dict(_config.from_dict(saved, type(cfg)))
+        saved = _config.to_dict(_config.from_dict(saved, type(cfg)))
     except (TypeError, ValueError) as err:
         raise ValueError(f"cannot adopt {source}: its config.json: {err}") from err
     # The preset's name is a label (a renamed preset version trains the same).
     saved["name"] = cfg.name
-    diffs = train.config_differences(saved, train.config_to_dict(cfg))
+    diffs = _config.differences(saved, _config.to_dict(cfg))
     if diffs:
         lines = "\n".join(f"  {k}: run {a!r} != cell {b!r}" for k, a, b in diffs)
         raise ValueError(
@@ -462,8 +461,9 @@ def run_ablation(
       The `summarize` output plus `meta` (settings and CPU time spent).
     """
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import cost as _cost  # noqa: PLC0415 (heavy imports on use)
-    from carplan_jax import evaluate, train  # noqa: PLC0415
+    from carplan_jax import evaluation as carplan_evaluation  # noqa: PLC0415
+    from carplan_jax.evaluation import cost as _cost  # noqa: PLC0415
+    from carplan_jax.training import loop as train  # noqa: PLC0415
 
     if isinstance(table, str):
         if table not in TABLES:
@@ -522,8 +522,8 @@ def run_ablation(
                     from waymax_lite import cli as wl_cli  # noqa: PLC0415
 
                     scenarios = list(wl_cli.iter_scenarios(data, num))
-                params, ecfg = evaluate.load_checkpoint(rdir / "policy_best")
-                res = evaluate.evaluate_carplan(
+                params, ecfg = carplan_evaluation.load_checkpoint(rdir / "policy_best")
+                res = carplan_evaluation.evaluate_carplan(
                     params,
                     ecfg,
                     scenarios,
@@ -598,7 +598,7 @@ def _selected_open_loop(
     rdir: pathlib.Path, summary: Mapping[str, Any]
 ) -> dict[str, float]:
     """Open-loop validation metrics of the selected checkpoint (logged at its step)."""
-    from carplan_jax import train  # noqa: PLC0415
+    from carplan_jax.training import loop as train  # noqa: PLC0415
 
     entry = train.logged_validation(rdir, summary.get("selected_step"))
     found = {k: entry[k] for k in OPEN_LOOP_KEYS if k in entry}

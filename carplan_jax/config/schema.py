@@ -1,20 +1,13 @@
 """Frozen experiment configuration: model, features, losses, optimiser, training.
 
-Configs are code: `configs/{paper,cpu,tiny}.py` each define `get_config()`
-returning an `ExperimentConfig`. They round-trip through JSON (`to_dict` /
-`from_dict`, saved with every checkpoint) and accept dotted overrides
-(`override(cfg, ["model.num_experts=8"])`, the CLI's `--set`).
+Configs are code: `configs/<preset>.py` each define `get_config()` returning an
+`ExperimentConfig`; `serialize` round-trips them through JSON and applies dotted
+overrides, `presets.load_config` loads them by name.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import json
-import pathlib
-import runpy
-import typing
-from collections.abc import Sequence
 from typing import Any, Union
 
 DPE_TARGETS = ("agents", "map", "both")
@@ -270,7 +263,7 @@ class LossConfig:
 
 @dataclasses.dataclass(frozen=True)
 class AugmentConfig:
-    """State-perturbation augmentation (PLUTO / PlanTF; `carplan_jax.augment`).
+    """State-perturbation augmentation (PLUTO / PlanTF; `carplan_jax.training.augment`).
 
     Attributes:
       perturb_prob: probability to perturb a training sample's AV state.
@@ -393,7 +386,7 @@ class TrainConfig:
       num_workers: processes generating synthetic scenes, or decoding and
         building samples of a stream (1 = in-process).
       stream: 'shards' / 'womd': stream `data_path` (file-sharded, shuffled,
-        bounded memory, exact resume; `carplan_jax.stream`) instead of loading
+        bounded memory, exact resume; `carplan_jax.data.stream`) instead of loading
         it whole into memory and caching it as one sample table. Use it for
         anything larger than a few thousand scenarios.
       shuffle_buffer: records in the stream's shuffle buffer.
@@ -418,7 +411,7 @@ class TrainConfig:
       closed_loop_agents: 'idm' (reactive) or 'log' (non-reactive) others.
       fast_compile: compile the run's programs (train step, init, validation,
         closed-loop rollout) for compile speed, not run speed
-        (`carplan_jax.xla_options`): for short runs such as `tiny`'s.
+        (`carplan_jax.training.xla_options`): for short runs such as `tiny`'s.
     """
 
     batch_size: int = 32
@@ -527,137 +520,3 @@ def _check_positive_int(cfg: Any, name: str) -> None:
         raise ValueError(
             f"{type(cfg).__name__}.{name} must be a positive int, got {value!r}"
         )
-
-
-def to_dict(cfg: Any) -> dict[str, Any]:
-    """A JSON-serialisable nested dict of a config dataclass."""
-    return dataclasses.asdict(cfg)
-
-
-def to_json(cfg: Any) -> str:
-    """`to_dict` as indented JSON."""
-    return json.dumps(to_dict(cfg), indent=2, sort_keys=True)
-
-
-def from_dict(data: dict[str, Any], cls: type = ExperimentConfig) -> Any:
-    """Inverse of `to_dict`; raises ValueError on unknown keys.
-
-    Missing keys keep their defaults, so configs saved by older code still load.
-    """
-    if not isinstance(data, dict):
-        raise ValueError(f"{cls.__name__} expects a dict, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ValueError(
-            f"unknown {cls.__name__} keys {unknown}; valid keys: {sorted(names)}"
-        )
-    kwargs = {}
-    for key, value in data.items():
-        hint = hints[key]
-        if dataclasses.is_dataclass(hint):
-            kwargs[key] = from_dict(value, hint)
-        else:
-            kwargs[key] = tuple(value) if isinstance(value, list) else value
-    return cls(**kwargs)
-
-
-def from_json(text: str) -> ExperimentConfig:
-    """Parses `to_json` output."""
-    return from_dict(json.loads(text))
-
-
-def _parse_value(raw: str, current: Any, where: str) -> Any:
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    if isinstance(current, bool):
-        if not isinstance(value, bool):
-            raise ValueError(f"{where} expects true/false, got {raw!r}")
-        return value
-    if isinstance(current, float) and isinstance(value, int):
-        return float(value)
-    if isinstance(current, str) and not isinstance(value, str):
-        return raw
-    if isinstance(current, tuple) and isinstance(value, list):
-        return tuple(value)  # JSON has no tuples; keep the config hashable
-    return value
-
-
-def override(cfg: Any, overrides: Sequence[str]) -> Any:
-    """Applies dotted `key=value` overrides, e.g. `["model.num_experts=8"]`.
-
-    Values are parsed as JSON (`8`, `0.5`, `true`, `"x"`), falling back to the raw
-    string (`model.top_k=all`). Raises ValueError on unknown keys or bad values;
-    the resulting config is re-validated.
-    """
-    for item in overrides:
-        if "=" not in item:
-            raise ValueError(f"override {item!r} is not of the form key=value")
-        key, raw = item.split("=", 1)
-        parts = key.strip().split(".")
-        cfg = _override_one(cfg, parts, raw.strip(), key.strip())
-    return cfg
-
-
-def _override_one(cfg: Any, parts: list[str], raw: str, full_key: str) -> Any:
-    names = [f.name for f in dataclasses.fields(cfg)]
-    head = parts[0]
-    if head not in names:
-        raise ValueError(
-            f"unknown config key {full_key!r}: {type(cfg).__name__} has no field "
-            f"{head!r} (valid: {names})"
-        )
-    current = getattr(cfg, head)
-    if len(parts) > 1:
-        if not dataclasses.is_dataclass(current):
-            raise ValueError(f"unknown config key {full_key!r}: {head!r} is a leaf")
-        return dataclasses.replace(
-            cfg, **{head: _override_one(current, parts[1:], raw, full_key)}
-        )
-    if dataclasses.is_dataclass(current):
-        raise ValueError(f"config key {full_key!r} names a section, not a value")
-    return dataclasses.replace(cfg, **{head: _parse_value(raw, current, full_key)})
-
-
-# Presets are the modules `configs/<name>.py`; `cpu_v1` is the first version of
-# `cpu` (what the shipped checkpoints were trained with).
-PRESETS = ("paper", "cpu", "cpu_v1", "tiny")
-
-
-def load_config(
-    name_or_path: str = "paper", overrides: Sequence[str] = ()
-) -> ExperimentConfig:
-    """Loads a preset name (`PRESETS`), a `.py` file defining
-    `get_config()`, or a `.json` file written by `to_json`; then applies
-    `overrides`.
-
-    A bare name that is not a preset resolves to `configs/<name>.py` when that
-    exists; `configs/<preset>.py` outside a checkout resolves to the preset.
-    """
-    path = pathlib.Path(name_or_path)
-    if name_or_path not in PRESETS and path.suffix == "" and not path.exists():
-        candidate = pathlib.Path("configs") / f"{name_or_path}.py"
-        if candidate.exists():
-            name_or_path = str(candidate)
-    elif path.suffix == ".py" and path.stem in PRESETS and not path.exists():
-        name_or_path = path.stem
-    if name_or_path in PRESETS:
-        cfg = importlib.import_module(f"configs.{name_or_path}").get_config()
-    else:
-        path = pathlib.Path(name_or_path)
-        if not path.exists():
-            raise ValueError(
-                f"config {name_or_path!r} is neither a preset {PRESETS} nor a file"
-            )
-        if path.suffix == ".json":
-            cfg = from_json(path.read_text())
-        elif path.suffix == ".py":
-            cfg = runpy.run_path(str(path))["get_config"]()
-        else:
-            raise ValueError(f"config file {path} must be .py or .json")
-    if not isinstance(cfg, ExperimentConfig):
-        raise ValueError(f"config {name_or_path!r} is not an ExperimentConfig")
-    return override(cfg, overrides)

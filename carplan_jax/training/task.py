@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from carplan_jax import data
-from carplan_jax.train_step import LossFn
+from carplan_jax.training.step import LossFn
 
 __all__ = ["Task", "example_batch", "make_task", "open_loop_metrics"]
 
@@ -72,7 +72,8 @@ def open_loop_metrics(params: Any, batch: Any, config: Any) -> dict[str, Any]:
       routed assignments times E, 1 = balanced; `moe_entropy`: mean router
       entropy).
     """
-    from carplan_jax import losses, policy  # noqa: PLC0415
+    from carplan_jax import policy  # noqa: PLC0415
+    from carplan_jax.training import losses  # noqa: PLC0415
 
     f, tg = batch.features, batch.targets
     out, _ = policy.apply_net(params["policy"], f, config, deterministic=True)
@@ -152,7 +153,11 @@ def _carplan_functions(config: Any) -> tuple[Callable, LossFn, Callable, Callabl
     programs it compiled for them (a resumed or repeated run in one process does
     not trace and compile the model again).
     """
-    from carplan_jax import augment, losses, policy  # noqa: PLC0415
+    from carplan_jax import policy  # noqa: PLC0415
+    from carplan_jax.training import (
+        augment,  # noqa: PLC0415
+        losses,  # noqa: PLC0415
+    )
 
     def loss_fn(params, batch, key):
         if config.augment.perturb_prob > 0:
@@ -253,10 +258,10 @@ def make_task(
         def closed_loop_fn(params):
             # Built on first use (dev scenes cached on disk), not at start-up.
             nonlocal validator
-            from carplan_jax import evaluate  # noqa: PLC0415
+            from carplan_jax import evaluation  # noqa: PLC0415
 
             if validator is None:
-                validator = evaluate.make_closed_loop_validator(
+                validator = evaluation.make_closed_loop_validator(
                     config,
                     tcfg.closed_loop_scenes,
                     batch_size=tcfg.closed_loop_batch_size,

@@ -8,7 +8,7 @@
           + w_pred L_pred                         (if model.use_aux_prediction)
           + w_drivable L_drivable                 (PLUTO's drivable-area cost)
 
-L_drivable is PLUTO's L_col (`carplan_jax.drivable`) on the target mode (or on
+L_drivable is PLUTO's L_col (`carplan_jax.training.drivable`) on the target mode (or on
 every valid mode with `loss.drivable_all_modes`), for samples whose AV currently
 stands on the drivable area. L_z is ST-MoE's router z-loss.
 
@@ -26,12 +26,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from carplan_jax import drivable as _drivable
 from carplan_jax import policy as _policy
 from carplan_jax import types
 from carplan_jax.config import ExperimentConfig
 from carplan_jax.model import disp_head as _disp_head
 from carplan_jax.model import moe
+from carplan_jax.training import drivable as _drivable
 
 
 def smooth_l1(x: jax.Array, beta: float = 1.0) -> jax.Array:

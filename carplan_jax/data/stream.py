@@ -20,7 +20,7 @@ batches, independent of the size of the glob; the only per-file state is a recor
 count (cached on disk, keyed by path, size and mtime).
 
 `feature_cache` builds the samples of every file once into an on-disk
-`data.SampleStore` (one memory-mapped shard per input file, keyed by the files,
+`store.SampleStore` (one memory-mapped shard per input file, keyed by the files,
 the feature and dataset configs and the decoder / feature code); a stream given
 that store reads ready samples in the same order instead of decoding.
 """
@@ -36,6 +36,9 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
+
+from carplan_jax.data import sources as _sources
+from carplan_jax.data import store as _store
 
 __all__ = [
     "StreamSpec",
@@ -56,7 +59,7 @@ class StreamSpec:
     """What a stream reads and how it orders it.
 
     Attributes:
-      paths: the files, sorted (`data.expand_paths` of the glob).
+      paths: the files, sorted (`sources.expand_paths` of the glob).
       kind: 'womd' (TFRecord of tf.Example or Scenario) or 'shards'.
       seed: the order's seed (the run's `train.seed`).
       buffer: shuffle-buffer size in records (0 or 1: file order, no shuffle).
@@ -291,10 +294,8 @@ class _Reader:
 
         path = self.spec.paths[file]
         if self.spec.kind == "shards":
-            from carplan_jax import data  # noqa: PLC0415
-
             states = self._lru(
-                self._shards, file, lambda: data.load_shard_states(path), keep=2
+                self._shards, file, lambda: _sources.load_shard_states(path), keep=2
             )
             return states[record]
         offsets = self._lru(
@@ -322,10 +323,9 @@ _WORKER: dict[str, Any] = {}
 def _worker_init(
     spec: StreamSpec, feature_config: Any, dataset_config: Any, batch_size: int
 ) -> None:
-    from carplan_jax import data  # noqa: PLC0415
 
     _WORKER["reader"] = _Reader(spec, dataset_config)
-    _WORKER["builder"] = data.SampleBuilder(
+    _WORKER["builder"] = _sources.SampleBuilder(
         feature_config, chunk=batch_size, fixed_chunk=True
     )
 
@@ -343,20 +343,15 @@ def _cache_job(job: tuple) -> tuple[int, int]:
     """Worker: every record of file `k` -> samples -> shard `k` of the store."""
     import jax  # noqa: PLC0415
 
-    from carplan_jax import data  # noqa: PLC0415
-
     root, spec, k, count, feature_config, dataset_config = job
     reader = _Reader(spec, dataset_config)
-    builder = data._WORKER_BUILDERS.get(feature_config)
-    if builder is None:  # one compilation per worker process
-        builder = data.SampleBuilder(feature_config, fixed_chunk=True)
-        data._WORKER_BUILDERS[feature_config] = builder
+    builder = _sources.worker_builder(feature_config)
     parts = []  # chunk by chunk: a few decoded scenarios in memory at a time
     for lo in range(0, count, builder.chunk):
         hi = min(lo + builder.chunk, count)
         parts.append(builder([reader.state(k, r) for r in range(lo, hi)]))
     samples = jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
-    data.save_shard(root, k, samples, {"file": spec.paths[k]})
+    _store.save_shard(root, k, samples, {"file": spec.paths[k]})
     return k, count
 
 
@@ -376,12 +371,10 @@ def feature_cache(
     processes, one file per job; an interrupted build resumes shard by shard.
 
     Returns:
-      A `data.SampleStore` over all records (held-out ones included).
+      A `store.SampleStore` over all records (held-out ones included).
     """
     import glob as _glob  # noqa: PLC0415
     import pathlib  # noqa: PLC0415
-
-    from carplan_jax import data  # noqa: PLC0415
 
     sizes = file_sizes(spec, cache_dir)
     h = hashlib.sha256()
@@ -395,7 +388,7 @@ def feature_cache(
         "files": stamps,
         "features": repr(feature_config),
         "dataset": repr(dataset_config),
-        "code": data.code_fingerprint() + h.hexdigest()[:16],
+        "code": _store.code_fingerprint() + h.hexdigest()[:16],
     }
     digest = hashlib.sha256(json.dumps(key, default=str).encode()).hexdigest()[:16]
     base = os.path.expanduser(cache_dir or "~/.cache/carplan_jax")
@@ -406,7 +399,7 @@ def feature_cache(
     jobs = [
         (root, spec, k, n, feature_config, dataset_config)
         for k, n in enumerate(sizes)
-        if n and data._shard_count(root, k) != n
+        if n and _store.shard_count(root, k) != n
     ]
     if jobs:
         from tqdm.auto import tqdm  # noqa: PLC0415
@@ -417,10 +410,10 @@ def feature_cache(
             unit="rec",
             disable=not progress,
         )
-        for _, n in data._run_jobs(_cache_job, jobs, num_workers):
+        for _, n in _store.run_jobs(_cache_job, jobs, num_workers):
             bar.update(n)
         bar.close()
-    return data.SampleStore(root, sizes, sum(sizes))
+    return _store.SampleStore(root, sizes, sum(sizes))
 
 
 def stream_batches(

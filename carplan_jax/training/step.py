@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from carplan_jax import parallel, train_state
+from carplan_jax.training import parallel
+from carplan_jax.training import state as train_state
 
 __all__ = ["LossFn", "jit_train_step", "make_train_step"]
 
