@@ -8,7 +8,7 @@ import pytest
 
 from waymax_lite import datatypes, metrics
 from waymax_lite import synthetic as S
-from waymax_lite.synthetic import roads, splits, traffic
+from waymax_lite.synthetic import layouts, splits, traffic
 
 CFG = S.SyntheticConfig()
 
@@ -69,7 +69,7 @@ def test_split_seeds_disjoint_and_bounds():
     assert len(S.scenario_id("synthetic-train", 10**12)) <= datatypes.SCENARIO_ID_LEN
 
 
-@pytest.mark.parametrize("layout", roads.LAYOUTS)
+@pytest.mark.parametrize("layout", layouts.LAYOUTS)
 def test_each_layout_generates_and_validates(layout):
     flat, info = _layout_scene(layout)
     assert info.layout == layout

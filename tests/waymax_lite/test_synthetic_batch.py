@@ -8,7 +8,7 @@ import pytest
 from test_synthetic_pins import EPISODE, PINNED_EPISODE, update_digest
 
 from waymax_lite import synthetic as S
-from waymax_lite.synthetic import scenario
+from waymax_lite.synthetic import windows
 
 
 def digest(windows) -> str:
@@ -31,15 +31,14 @@ def test_batched_episodes_equal_the_pinned_and_the_single_ones():
 
 def test_batched_redraws_follow_the_single_episode(monkeypatch):
     """A rejected episode is re-drawn alone; the others keep their first draw."""
-    window = scenario._window
+    window = windows.window
 
-    def reject_first_attempt_of_2(split, index, cfg, sim_out, *args):
-        attempt = args[-2]
-        if index == 2 and attempt == 0:
+    def reject_first_attempt_of_2(cfg, ep, *args):
+        if ep.key.index == 2 and ep.key.attempt == 0:
             return "rejected by the test"
-        return window(split, index, cfg, sim_out, *args)
+        return window(cfg, ep, *args)
 
-    monkeypatch.setattr(scenario, "_window", reject_first_attempt_of_2)
+    monkeypatch.setattr(windows, "window", reject_first_attempt_of_2)
     cfg = S.SyntheticConfig()
     batch = S.generate_windows_batch("synthetic-dev", [1, 2, 3], cfg, 2, 30)
     assert [w[0][1].attempts for w in batch] == [1, 2, 1]
@@ -49,7 +48,7 @@ def test_batched_redraws_follow_the_single_episode(monkeypatch):
 
 
 def test_batched_episode_rejected_in_all_attempts_is_empty(monkeypatch):
-    monkeypatch.setattr(scenario, "_window", lambda *a: "rejected by the test")
+    monkeypatch.setattr(windows, "window", lambda *a: "rejected by the test")
     cfg = S.SyntheticConfig(max_attempts=2)
     assert S.generate_windows_batch("synthetic-dev", [4], cfg) == [[]]
     with pytest.raises(S.GenerationError):

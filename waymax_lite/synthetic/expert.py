@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from waymax_lite.synthetic import roads
+from waymax_lite.synthetic.network import LANE_BIKE, RoadNetwork
+from waymax_lite.synthetic.polylines import arclength
 
 # Sampling weights of the SDC's manoeuvre where the layout offers it.
 MOVEMENT_WEIGHTS = {"straight": 1.0, "left": 1.0, "right": 1.0, "uturn": 0.35}
 
 
-def enumerate_routes(net: roads.RoadNetwork, start: int, max_len=420.0, max_routes=64):
+def enumerate_routes(net: RoadNetwork, start: int, max_len=420.0, max_routes=64):
     """Depth-first lane sequences from `start` (no lane repeated)."""
     out = []
     stack = [([start], net.lane(start).length)]
@@ -43,7 +44,7 @@ def route_movement(net, lanes):
 def travel_lanes(net, incoming_only=False):
     out = []
     for ln in net.lanes:
-        if ln.junction or ln.kind == roads.LANE_BIKE:
+        if ln.junction or ln.kind == LANE_BIKE:
             continue
         if incoming_only and not ln.incoming:
             continue
@@ -51,7 +52,7 @@ def travel_lanes(net, incoming_only=False):
     return out
 
 
-def choose_sdc_start(net: roads.RoadNetwork, rng: np.random.Generator, warmup_s: float):
+def choose_sdc_start(net: RoadNetwork, rng: np.random.Generator, warmup_s: float):
     """Picks the SDC's lane, arc length on it and its lane sequence.
 
     Returns `(lane_sequence, s_on_first_lane, movement, waiting)`; `waiting`
@@ -159,7 +160,7 @@ def build_paths(
                 ids.append(np.full(len(xy[-1]), l2))
             xy = np.concatenate(xy)
             ids = np.concatenate(ids)
-            cum = roads.arclength(xy)
+            cum = arclength(xy)
             s = np.arange(s0, min(cum[-1], s0 + Q * spacing), spacing)[:Q]
             if len(s) < 2:
                 continue

@@ -1,4 +1,4 @@
-"""Checks of the generated data itself (issue item 6) and split writing (item 7)."""
+"""Checks of the generated data itself, and writing splits as shards."""
 
 from __future__ import annotations
 
@@ -12,7 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from waymax_lite import datatypes, evaluation, metrics
-from waymax_lite.synthetic import roads, scenario
+from waymax_lite.synthetic import scenario
+from waymax_lite.synthetic.assemble import stack_flat, state_from_flat
+from waymax_lite.synthetic.config import SyntheticConfig
+from waymax_lite.synthetic.layouts import LAYOUTS
 
 T_EVAL = np.arange(datatypes.CURRENT_INDEX, datatypes.NUM_TIMESTEPS - 1)  # 10..89
 
@@ -68,7 +71,7 @@ def run_report(
     verbose: bool = True,
 ) -> dict:
     """Generates `num` scenes of `split` and summarises the data checks."""
-    config = config or scenario.SyntheticConfig()
+    config = config or SyntheticConfig()
     lay, intent, move = (
         collections.Counter(),
         collections.Counter(),
@@ -122,7 +125,7 @@ def run_report(
         split=split,
         num=num,
         start=start,
-        layouts={k: lay[k] for k in roads.LAYOUTS},
+        layouts={k: lay[k] for k in LAYOUTS},
         intentions={k: intent[k] for k in evaluation.INTENTION_CLASSES},
         planned_movements=dict(sorted(move.items())),
         sdc_overlap_rate=n_ov / num,
@@ -195,7 +198,7 @@ def write_split(path: str, split: str, indices, config=None, shard_size: int = 1
     """
     from waymax_lite.io import shards
 
-    config = config or scenario.SyntheticConfig()
+    config = config or SyntheticConfig()
     os.makedirs(path, exist_ok=True)
     indices = list(indices)
     files = []
@@ -203,12 +206,10 @@ def write_split(path: str, split: str, indices, config=None, shard_size: int = 1
         chunk = indices[lo : lo + shard_size]
         res = [scenario.generate_flat(split, k, config) for k in chunk]
         flats, infos = [r[0] for r in res], [r[1] for r in res]
-        state = jax.tree.map(
-            np.asarray, scenario.state_from_flat(scenario.stack_flat(list(flats)))
-        )
+        state = jax.tree.map(np.asarray, state_from_flat(stack_flat(list(flats))))
         extra = dict(
             index=np.array([i.index for i in infos], np.int64),
-            layout=np.array([roads.LAYOUTS.index(i.layout) for i in infos], np.int32),
+            layout=np.array([LAYOUTS.index(i.layout) for i in infos], np.int32),
             intention=np.array([i.intention for i in infos], np.int32),
         )
         f = os.path.join(path, f"{split}-{n:05d}.npz")

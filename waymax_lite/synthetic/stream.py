@@ -9,6 +9,8 @@ import multiprocessing as mp
 from collections.abc import Iterator
 
 from waymax_lite.synthetic import scenario, splits
+from waymax_lite.synthetic.assemble import stack_flat, state_from_flat
+from waymax_lite.synthetic.config import SyntheticConfig
 
 
 def _worker(split, index, config):
@@ -21,7 +23,7 @@ def iterate_batches(
     split: str = "synthetic-train",
     batch_size: int = 32,
     start: int = 0,
-    config: scenario.SyntheticConfig = scenario.SyntheticConfig(),
+    config: SyntheticConfig = SyntheticConfig(),
     num_workers: int = 0,
     prefetch: int = 2,
     num_batches: int | None = None,
@@ -66,4 +68,4 @@ def iterate_batches(
 def _to_batch(res):
     flats = [r[0] for r in res]
     infos = [r[1] for r in res]
-    return scenario.state_from_flat(scenario.stack_flat(flats)), infos
+    return state_from_flat(stack_flat(flats)), infos

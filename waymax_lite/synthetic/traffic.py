@@ -26,10 +26,11 @@ import math
 
 import numpy as np
 
-from waymax_lite.synthetic import roads
+from waymax_lite.synthetic.network import LANE_DS, PedPath, RoadNetwork
+from waymax_lite.synthetic.polylines import arclength, curvature, headings
 
 DT = 0.1
-DS = roads.LANE_DS
+DS = LANE_DS
 WIN = 90  # look-ahead samples
 STRIDE = 2  # route samples per look-ahead sample (1 m)
 MAX_ROUTE = 1600  # route samples (800 m)
@@ -51,12 +52,12 @@ class Route:
 
 
 def _smooth_speed_limit(xy, lane_limit, a_lat):
-    k = np.abs(roads.curvature(xy))
+    k = np.abs(curvature(xy))
     k = np.convolve(k, np.ones(9) / 9, mode="same")
     return np.minimum(lane_limit, np.sqrt(a_lat / np.maximum(k, 1e-4)))
 
 
-def build_route(net: roads.RoadNetwork, lane_ids: list, a_lat=2.0) -> Route:
+def build_route(net: RoadNetwork, lane_ids: list, a_lat=2.0) -> Route:
     pts, lane_of, offsets, lim = [], [], {}, []
     total = 0.0
     for m, lid in enumerate(lane_ids):
@@ -73,7 +74,7 @@ def build_route(net: roads.RoadNetwork, lane_ids: list, a_lat=2.0) -> Route:
     xy = np.concatenate(pts)
     lane_of = np.concatenate(lane_of)
     lim = np.concatenate(lim)
-    cum = roads.arclength(xy)
+    cum = arclength(xy)
     length = float(cum[-1])
     s = np.arange(0.0, length, DS)
     s = np.append(s, length) if length - s[-1] > 1e-6 else s
@@ -102,7 +103,7 @@ def build_route(net: roads.RoadNetwork, lane_ids: list, a_lat=2.0) -> Route:
         list(lane_ids),
         offsets,
         rxy,
-        roads.headings(rxy),
+        headings(rxy),
         lane_of[idx],
         vlim,
         length,
@@ -329,7 +330,7 @@ class Sim:
 
     def __init__(
         self,
-        net: roads.RoadNetwork,
+        net: RoadNetwork,
         rng: np.random.Generator,
         t0: float,
         table: RouteTable | None = None,
@@ -398,10 +399,10 @@ class Sim:
     def add_parked(self, xy, yaw, size):
         return self._new(PARKED, VEHICLE, size, (xy[0], xy[1], yaw, 0.0, 0.0))
 
-    def add_ped(self, path: roads.PedPath, s, speed, size, wait=0.0, sidewalk=False):
-        h = roads.headings(path.xy)
+    def add_ped(self, path: PedPath, s, speed, size, wait=0.0, sidewalk=False):
+        h = headings(path.xy)
         i = self._new(PED, PEDESTRIAN, size, None, None, None, s, 0.0)
-        self.ped_path[i] = (path, h, roads.arclength(path.xy), speed, sidewalk)
+        self.ped_path[i] = (path, h, arclength(path.xy), speed, sidewalk)
         self._ped_xy[i] = (
             np.ascontiguousarray(path.xy[:, 0]),
             np.ascontiguousarray(path.xy[:, 1]),
