@@ -255,7 +255,9 @@ def _arm_geometry(rng, layout: str, plan: _ArmPlan) -> _ArmGeometry:
     return _ArmGeometry(u, nrm, w_r, w_l, mouth, s_stop, crosswalk, **ring)
 
 
-def _add_kerbs(b: NetworkBuilder, layout: str, plan: _ArmPlan, geo, arms) -> None:
+def _add_kerbs(
+    b: NetworkBuilder, layout: str, plan: _ArmPlan, geo: _ArmGeometry, arms
+) -> None:
     """Kerb corners: arm i's left edge (inward) -> fillet -> arm i+1's right edge.
 
     In a roundabout the fillets join the outer circle, and the central island
@@ -323,7 +325,9 @@ def _straight_pairs(layout: str, ins: list, outs: list) -> list:
     return pairs
 
 
-def _add_connectors(b: NetworkBuilder, layout: str, plan: _ArmPlan, geo, arms):
+def _add_connectors(
+    b: NetworkBuilder, layout: str, plan: _ArmPlan, geo: _ArmGeometry, arms
+):
     """Connector lanes of a four-way or T-junction, arm by arm, movement by movement.
 
     Straight: Bezier; left / right: line-arc-line (Bezier when that fails);
@@ -406,7 +410,7 @@ def _add_connectors(b: NetworkBuilder, layout: str, plan: _ArmPlan, geo, arms):
                 ln.successors.append(c.id)
 
 
-def _add_ring(b: NetworkBuilder, plan: _ArmPlan, geo, arms) -> None:
+def _add_ring(b: NetworkBuilder, plan: _ArmPlan, geo: _ArmGeometry, arms) -> None:
     """The roundabout's ring lanes (counter-clockwise) with entries and exits.
 
     Each arm exits the ring at `ang - dx` and enters it at `ang + dx`; the ring
