@@ -29,6 +29,7 @@ LONG_MODULES = {
     "waymax_lite.nuplan": "the nuPlan closed-loop score (CLS) and its terms",
     "waymax_lite.rollout": "the rollout with its scenario-constant metric tables",
     "waymax_lite.synthetic.traffic": "the generator's vectorised traffic simulation",
+    "waymax_lite.synthetic.junctions": "four-way, T-junction and roundabout layouts",
     "waymax_lite.viz": "the scene, episode and GIF renderers",
 }
 MAX_LINES = 500
