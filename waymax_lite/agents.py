@@ -10,7 +10,7 @@ Every actor accepts states with any leading batch dims `(...)` and works under
 jit and vmap; the IDM kernel is written for one scenario and vmapped over the
 leading dims internally.
 
-Actors (waymax_lite spec section 4): log playback, expert (log inverted through a
+Actors: log playback, expert (log inverted through a
 dynamics model and replayed forward: the "Logged Oracle"), constant velocity,
 stationary, and `IDMRoutePolicy`-style IDM along each agent's own logged path.
 """
@@ -202,7 +202,7 @@ def constant_velocity_actor(
 ) -> Actor:
     """Keeps the current velocity: target x += vel_x dt, y += vel_y dt.
 
-    With `dynamics` (spec section 4.3, Waymax's constant-speed actor) the target
+    With `dynamics` (Waymax's constant-speed actor) the target
     pose is inverted through the model and stepped forward, so the object moves as
     that model allows: through `InvertibleBicycleModel` the yaw turns to the
     velocity heading (within the curvature limit). Without, the target is applied
@@ -243,7 +243,7 @@ def stationary_actor(mask_fn: MaskFn = sdc_mask) -> Actor:
 
 @dataclasses.dataclass(frozen=True)
 class IDMConfig:
-    """IDM route-following sim agents (spec section 4.4; LatentDriver defaults).
+    """IDM route-following sim agents (LatentDriver defaults).
 
     Attributes:
       desired_vel: v0 [m/s].
@@ -534,7 +534,7 @@ def idm_update(
 def idm_route_actor(
     config: IDMConfig = IDMConfig(), mask_fn: MaskFn = non_sdc_mask
 ) -> Actor:
-    """IDM sim agents following their own logged paths (spec section 4.4)."""
+    """IDM sim agents following their own logged paths."""
 
     def select_action(params, state, actor_state, rng):
         del params, rng

@@ -12,7 +12,7 @@ Everything is elementwise over arbitrary leading dims `(...)` and works under
 jit/vmap. The simulator writes an update into the state (see `simulator.step`);
 these models never touch a `SimulatorState`.
 
-Models (waymax_lite spec section 3):
+Models:
 
 - `InvertibleBicycleModel`: (acceleration [m/s^2], steering curvature [1/m]).
 - `DeltaGlobal`: (dx, dy, dyaw) in the global frame per step.

@@ -1,4 +1,4 @@
-"""LatentDriver's episode scoring and aggregation (spec waymax_lite.md section 5.8).
+"""LatentDriver's episode scoring and aggregation.
 
 Per episode, from the SDC metrics of the pre-step states t = 10..89:
 OR = any offroad, CR = any overlap, PR = progress at the last evaluated step
@@ -55,7 +55,7 @@ EPISODE_KEYS = ("OR", "CR", "PR", *AR_KEYS, AR_MEAN_KEY)
 
 
 # --------------------------------------------------------------------------------
-# Intention labels (section 5.8 item 7)
+# Intention labels
 
 
 def intention_class(log_xy: Any, log_yaw: Any, valid: Any = None) -> int:
@@ -119,7 +119,7 @@ def intention_class(log_xy: Any, log_yaw: Any, valid: Any = None) -> int:
 
 
 # --------------------------------------------------------------------------------
-# Per-episode results (section 5.8 item 4)
+# Per-episode results
 
 
 def episode_results(
@@ -167,7 +167,7 @@ def episode_results(
 
 
 # --------------------------------------------------------------------------------
-# Aggregation (section 5.8 items 5-6)
+# Aggregation
 
 
 def _means(per_episode: Mapping[str, np.ndarray], sel: np.ndarray) -> dict:

@@ -1,4 +1,4 @@
-"""Per-object and SDC metrics of a `SimulatorState` (spec waymax_lite.md section 5).
+"""Per-object and SDC metrics of a `SimulatorState`.
 
 Every metric returns a `MetricResult(value, valid)`; `masked_value()` sets invalid
 entries to 0, which is what the evaluation protocol aggregates.
@@ -79,7 +79,7 @@ def _sdc_index(state: datatypes.SimulatorState) -> jax.Array:
 
 
 # --------------------------------------------------------------------------------
-# Overlap (section 5.1)
+# Overlap
 
 
 def overlap(state: datatypes.SimulatorState) -> MetricResult:
@@ -117,7 +117,7 @@ def sdc_overlap(state: datatypes.SimulatorState) -> MetricResult:
 
 
 # --------------------------------------------------------------------------------
-# Offroad (section 5.2)
+# Offroad
 
 
 def is_road_edge(rg: datatypes.RoadgraphPoints) -> jax.Array:
@@ -295,7 +295,7 @@ def prefilter_road_edges(
 
 
 # --------------------------------------------------------------------------------
-# Log divergence, kinematic infeasibility (section 5.6)
+# Log divergence, kinematic infeasibility
 
 
 def log_divergence(state: datatypes.SimulatorState) -> MetricResult:
@@ -318,7 +318,7 @@ def kinematic_infeasibility(
     """Whether the sim transition `timestep-1 -> timestep` breaks the bicycle limits.
 
     Infers (a, kappa) with `dynamics.bicycle_inverse_controls` (the unclipped
-    bicycle inverse, spec section 3.1) on the sim trajectory and flags
+    bicycle inverse) on the sim trajectory and flags
     `|a| > max_accel + 1e-3` or `|kappa| > max_curvature + 1e-3`.
 
     Args:

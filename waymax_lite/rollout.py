@@ -29,7 +29,7 @@ COMPAT_MODES = ("latentdriver", "waymax")
 
 
 def compat_preset(compat: str) -> dict[str, Any]:
-    """The settings that differ between the two protocols (spec sections 3-5).
+    """The settings that differ between the two protocols (docs/simulator.md).
 
     'latentdriver' (the default; our AR/OR/CR/PR tables): IDM agents that reach
     the end of their log while moving are removed (`invalidate_on_end=True`), an

@@ -3,7 +3,7 @@
 Both functions accept a `SimulatorState` with any leading batch dims `(...)`
 (per-scenario timesteps may differ) and work under jit and vmap.
 
-Common update path (waymax_lite spec section 3), writing index t + 1:
+Common update path, writing index t + 1:
 
 - x, y, yaw, vel_x, vel_y come from the update for controlled rows and from
   log[t + 1] for the others;

@@ -1,7 +1,7 @@
 """Fast top-down pictures of a `SimulatorState` with Pillow (no matplotlib).
 
-Waymax users report 0.2-9 s per plotted frame and 70-80 s for a 9 s video
-(design spec §7.3, §8 item 5). Here every frame is drawn with `PIL.ImageDraw`:
+Waymax users report 0.2-9 s per plotted frame and 70-80 s for a 9 s video.
+Here every frame is drawn with `PIL.ImageDraw`:
 
 * The roadgraph is drawn once per scenario into a world-aligned (north-up) layer
   at the supersampled resolution and cached (keyed by a checksum of the

@@ -47,6 +47,9 @@ FORECASTS = ("predicted", "constant_velocity")
 class PostProcessConfig:
     """Settings of the hybrid post-processing.
 
+    The defaults and what each setting does to AR / CR / CLS on synthetic-dev
+    are in docs/carplan.md (hybrid post-processing).
+
     Attributes:
       top_n: candidates (by learned score) that are simulated and scored, each
         with its proposals (snapped, sped up).
@@ -66,24 +69,15 @@ class PostProcessConfig:
         in the collision check (0 = the plain nuPlan check).
       collision_margin_per_s: [m/s] and by this much more per second of
         look-ahead, since the forecasts of the other agents (and the
-        controller's tracking) drift with time: a plan that passes an oncoming
-        car 0.1 m apart 3 s ahead is not safe. 0.1 m/s changed no collision
-        on 512 synthetic-dev scenes (the remaining ones are not near misses).
+        controller's tracking) drift with time.
       agent_time_margin: each other object's box is lengthened at both ends
         by the distance it covers in this fraction of the look-ahead time (at
         4 s ahead, 0.1 = +-0.4 s of its travel): the forecasts err mostly in
-        timing along the agent's path, and a crossing the rules pass with a
-        fraction of a second to spare is not safe. 0 = off: 0.1 / 0.2 changed
-        no collision on 368 synthetic-dev scenes (AR[95:75] +0.00 / -0.38).
+        timing along the agent's path. 0 = off.
       vru_accel: [m/s^2] pedestrians' and cyclists' boxes grow on every side
         by the distance they could cover from rest at this acceleration,
         `min(vru_accel tau^2 / 2, vru_reach_m)` at look-ahead `tau`: a road
-        user standing at the kerb may start to cross (the reactive agents of
-        the benchmark do: IDM walks them along their logged path from the first
-        step, at up to 2 m/s^2), and neither the head (trained on logs where
-        they wait) nor constant velocity foresees it. 0 = off: 1.0 costs
-        AR[95:75] 1.9 on 96 synthetic-dev scenes (the SDC crawls past every
-        pedestrian near the road).
+        user standing at the kerb may start to cross. 0 = off.
       vru_reach_m: [m] the cap of that growth.
       min_progress_m: below this best progress, every candidate's progress is 1.
       weights: (progress, TTC, comfort) weights (nuPlan: 5, 5, 2).
@@ -97,28 +91,19 @@ class PostProcessConfig:
         close to the previous plan (over `consistency_steps`, at the same
         times) are preferred, so the selection does not flip between similar
         candidates from one step to the next (each flip is a jolt of
-        acceleration or yaw rate). 0 = off; needs the previous plan. 0.1 was
-        chosen on 128 synthetic-dev scenes: comfort 52 -> 60, CLS 89.6 -> 91.8,
-        AR[95:75] 94.1 -> 93.6 (0.3: comfort 68, AR 92.5).
+        acceleration or yaw rate). 0 = off; needs the previous plan.
       consistency_steps: compared steps (20 = the first 2 s).
       consistency_scale_m: [m] mean distance at which the score is exp(-1).
       max_plan_accel: [m/s^2] re-time every candidate (and proposal) along its
         own path so that it never speeds up faster than this
-        (`limit_acceleration`); braking is left as planned. None (default) =
-        off. nuPlan's comfort bound 2.4 lifts comfort but costs progress and
-        so AR (on 128 synthetic-dev scenes: comfort 52 -> 60, AR[95:75] 94.1 ->
-        91.7); the default keeps AR, the headline metric.
+        (`limit_acceleration`); braking is left as planned. None = off (it
+        lifts comfort but costs progress, and so AR).
       speed_factors: for each factor f, the top-N candidates are also scored
         re-timed along their own paths at up to f times their speed
         (`speed_up`, PDM-style speed proposals with the learned geometry), so
         the progress term can pick a faster safe plan when the model is
-        cautious (in turns it drives slower than the log, and AR counts an
-        episode below 95 % of the log's progress as a partial miss). () = off.
-        (1.2,) with top_n 4 was chosen on 128 synthetic-dev scenes: AR[95:75]
-        93.6 -> 95.5 at the same CR, with as many rollouts as before (4 x 3
-        instead of 6 x 2); 1.4: 95.2. Still chosen for the shipped 8,000-step
-        checkpoint (512 dev scenes, predicted forecasts): off, AR 95.78 ->
-        93.63 at the same CR.
+        cautious (AR counts an episode below 95 % of the log's progress as a
+        partial miss). () = off.
       speed_ramp_s: [s] the time over which a speed proposal's rate ramps from
         1 to f (it starts at the candidate's own speed).
       speed_progress_cap: the best progress that normalises the progress term
@@ -126,12 +111,8 @@ class PostProcessConfig:
         proposal scores at most as much progress as the furthest of them, and
         it ranks just below its own candidate on a tie: it can lift a cautious
         candidate up to what another learned candidate already reaches, but
-        never push the car past all of them. Without it the speed-up of the
-        top candidate has the same learned score and more progress, so it wins
-        whenever it is safe and the car drives faster than every learned
-        candidate, also where the expert waits. On all 1,000 synthetic-dev
-        scenes with the shipped checkpoint the cap leaves CR at 1.1 % and
-        costs AR[95:75] (95.08 -> 94.82) for CLS (92.84 -> 93.39), so it is off.
+        never push the car past all of them. Off by default (it trades AR for
+        CLS).
       fallback_brake: [m/s^2] when the rules reject every scored plan (all
         rule scores 0), drive the learned top candidate's path braked to a
         stop at this deceleration (`speed_up` with factor 0) instead of the
@@ -139,11 +120,7 @@ class PostProcessConfig:
         choice is to slow down. Only when every scored plan's first at-fault
         contact is within `fallback_within_s` (a contact forecast further
         ahead is often a false alarm, and braking for it costs progress).
-        None = off. 4.0 (default) was chosen on 512 synthetic-dev scenes with
-        the shipped checkpoint (reactive): AR[95:75] 95.90, CR 0.59 % against
-        95.86, 0.78 % (one collision fewer, no other episode worse off); on
-        all 1,000 synthetic-val scenes 95.04 / CR 1.20 % against 94.54 /
-        1.90 % without it.
+        None = off.
       fallback_within_s: [s] see `fallback_brake`.
       agent_forecast: how the other objects move in the simulated horizon:
         'predicted' follows the model's auxiliary prediction head
@@ -151,16 +128,10 @@ class PostProcessConfig:
         velocity for the rest; 'constant_velocity' projects every object at
         its current velocity. 'predicted' falls back to constant velocity when
         the checkpoint has no prediction head (`checkpointing.load_predictor`
-        returns None). On 64 synthetic-dev scenes the head's position error is
-        0.94 m median at 4 s against 1.44 m for constant velocity (1.74 /
-        4.41 m for moving agents); with the shipped `cpu` checkpoint on 512
-        synthetic-dev scenes (reactive) 'predicted' scores AR[95:75] 95.78,
-        CR 0.78 %, CLS 92.97 against 95.23, 0.98 %, 92.74 (all 1,000 dev
-        scenes with 'predicted': 95.08, 1.1 %, 92.84).
+        returns None).
       forecast_blend_s: [s] a predicted track fades in from constant velocity
         over this time (smoothstep), since the latter is the closer one over
-        the first second (mean error 0.26 m against 0.36 m at 1 s; blended
-        over 2 s: 0.24 m at 1 s, 1.27 m at 3 s, as the head alone).
+        the first second.
     """
 
     top_n: int = 4

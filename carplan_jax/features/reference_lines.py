@@ -1,6 +1,6 @@
 """Reference lines (the decoder's lateral queries, the paper's L_g), host side.
 
-Built once per scenario with numpy (ARCHITECTURE decision 6):
+Built once per scenario with numpy (why: docs/architecture.md):
 1. If the state has valid `sdc_paths` (WOMD v1.3.1), those are the candidates.
 2. Otherwise a lane graph is built from lane-centre samples (types 1, 2, and 3 if
    `include_bike_lanes`), grouped into lanes by contiguous equal id; lane j

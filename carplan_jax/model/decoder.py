@@ -1,7 +1,7 @@
 """CMD decoder: PLUTO queries (reference lines x longitudinal modes) refined by
 lateral SA, longitudinal SA and cross-attention to the scene, with a dense FFN in
 layer 0 and scene-specific experts routed by the Scene-Aware Router in layers
-1..L-1 (carplan.md §3, §6.2). Without SSE every layer is PLUTO's (ReLU FFN).
+1..L-1 (docs/carplan.md, CMD). Without SSE every layer is PLUTO's (ReLU FFN).
 
 Queries are `(R, K, D)` per sample. Heads: trajectories (x, y, cos, sin, vx, vy)
 over T steps per query and a score per query.

@@ -2,7 +2,7 @@
 
 Neither module is part of the policy: their params live beside the policy params
 (`policy.init_train`) and are only applied in `losses.compute_loss`, so the
-inference FLOPs of "baseline + DPE" equal the baseline's (decision 8).
+inference FLOPs of "baseline + DPE" equal the baseline's.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Token order: [AV (1) | agents (N_a) | map pieces (M)]. Every token gets a type
 embedding and a Fourier embedding of its pose (x, y, heading); then a pre-LN
-transformer with key padding and a final LayerNorm (PLUTO, carplan.md §2).
+transformer with key padding and a final LayerNorm (PLUTO).
 
 Agent-history encoder (documented deviation from PLUTO's neighbourhood-attention
 net): three 'SAME' temporal convolutions (kernel 3) over the 11 history frames with

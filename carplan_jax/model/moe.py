@@ -7,7 +7,7 @@ Routing (per query token x, after the router produces features u):
 where h = LN(q) = Q'_Expert. The N_s shared SwiGLU experts of width I are fused
 into one SwiGLU of width N_s * I (identical function, fewer ops).
 
-Experts by vmap-and-gather (ARCHITECTURE decision 7): the N routed experts are one
+Experts by vmap-and-gather: the N routed experts are one
 `nn.vmap`-ed SwiGLU with params stacked on a leading expert axis; all experts run
 on all tokens (static shapes), the top-K outputs are gathered per token and
 weighted. Gradients reach the gate only through w (indices are constants).

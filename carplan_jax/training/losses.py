@@ -12,7 +12,7 @@ L_drivable is PLUTO's L_col (`carplan_jax.training.drivable`) on the target mode
 every valid mode with `loss.drivable_all_modes`), for samples whose AV currently
 stands on the drivable area. L_z is ST-MoE's router z-loss.
 
-Target mode (PLUTO, carplan.md §4.1): r* = the valid reference line closest to
+Target mode (PLUTO): r* = the valid reference line closest to
 the last valid logged AV future point; k* = clip(floor(s / bin), 0, K-1) with s
 that point's arc length along r* and bin = line length / K. Only the target mode
 is regressed; the scores get a cross-entropy towards (r*, k*). Samples without a

@@ -1,6 +1,6 @@
 """Optimizer: global-norm clipping + AdamW with warmup-cosine decay and a decay mask.
 
-PLUTO (see `carplan.md` §5) trains with AdamW (beta 0.9/0.999, lr 1e-3, weight decay
+PLUTO trains with AdamW (beta 0.9/0.999, lr 1e-3, weight decay
 1e-4 on Linear/Conv/attention weights only), gradient clipping at global norm 5, and a
 per-epoch schedule of 3 warmup epochs followed by cosine decay to 1e-6 over 22 epochs.
 Here the schedule is the smooth per-step version: linear warmup over

@@ -96,7 +96,7 @@ def check_in(values, allowed, valid, path, record, field, what, axes=()) -> None
     )
 
 
-# WOMD enums (spec sections 1.3 to 1.5).
+# WOMD enums.
 OBJECT_TYPES = (0, 1, 2, 3, 4)
 ROADGRAPH_TYPES = (0, 1, 2, 3, *range(5, 21))
 LIGHT_STATES = tuple(range(9))

@@ -1,4 +1,4 @@
-"""WOMD `tf.train.Example` -> `SimulatorState` (spec section 2), without TF.
+"""WOMD `tf.train.Example` -> `SimulatorState` without TF.
 
 Every list is checked against its expected length (no silent padding); the
 roadgraph size R (20,000 in v1.0/v1.1, 30,000 in v1.2+) and the number of light
