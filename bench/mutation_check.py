@@ -62,7 +62,7 @@ MUTATIONS = [
     ),
     Mutation(
         "plan_loss_mode0",
-        "carplan_jax/losses.py",
+        "carplan_jax/training/losses.py",
         "    pred = ex.traj_raw[b, r_star, k_star]",
         "    pred = ex.traj_raw[b, r_star, 0]",
         (CJ + "test_losses.py", CJ + "test_policy.py", CJ + "test_values.py"),
@@ -98,7 +98,7 @@ MUTATIONS = [
     ),
     Mutation(
         "total_drops_w_cls",
-        "carplan_jax/losses.py",
+        "carplan_jax/training/losses.py",
         "        + lc.w_cls * l_cls\n",
         "        + l_cls\n",
         (CJ + "test_losses.py", CJ + "test_values.py"),
@@ -107,7 +107,7 @@ MUTATIONS = [
     ),
     Mutation(
         "target_bin_off",
-        "carplan_jax/losses.py",
+        "carplan_jax/training/losses.py",
         "    bin_len = fc.ref_points * fc.ref_spacing / k\n",
         "    bin_len = fc.ref_points * fc.ref_spacing / (k + 1)\n",
         (CJ + "test_losses.py", CJ + "test_values.py"),
@@ -126,7 +126,7 @@ MUTATIONS = [
     ),
     Mutation(
         "fde_last_step",
-        "carplan_jax/task.py",
+        "carplan_jax/training/task.py",
         "    fde = jnp.take_along_axis(err, last[:, None], -1)[:, 0]",
         "    fde = err[:, -1]",
         (CJ + "test_values.py",),
@@ -136,7 +136,7 @@ MUTATIONS = [
     # --- features ----------------------------------------------------------------
     Mutation(
         "history_off_by_one",
-        "carplan_jax/features.py",
+        "carplan_jax/features/build.py",
         "        a = _pad_front(a, num - 1, fill)\n"
         "        return jax.lax.dynamic_slice_in_dim(a, t, num, axis=-1)",
         "        a = _pad_front(a, num - 1, fill)\n"
@@ -228,7 +228,7 @@ MUTATIONS = [
     # --- pinned behaviours ------------------------------------------------------
     Mutation(
         "agent_heading_unwrapped",
-        "carplan_jax/features.py",
+        "carplan_jax/features/build.py",
         '    a_yaw = geometry.wrap_angle(hist["yaw"][sel_c] - yaw0)',
         '    a_yaw = hist["yaw"][sel_c] - yaw0',
         (CJ + "test_pins.py",),

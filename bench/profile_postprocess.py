@@ -104,7 +104,7 @@ def main(argv=None) -> None:
             speeds,
             jnp.stack([cur.length[sdc], cur.width[sdc]]),
             cur.z[sdc],
-            postprocess._nearest_objects(state, pp.num_agents),
+            postprocess.nearest_objects(state, pp.num_agents),
             inp.road_edges,
             jnp.stack([route.x[line], route.y[line]], -1),
             route.valid[line] & on[line],

@@ -18,9 +18,6 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 PACKAGES = ("carplan_jax", "waymax_lite", "configs")
 # Modules allowed over MAX_LINES, with the reason.
 LONG_MODULES = {
-    "carplan_jax.features.build": "one jitted feature program, exact distances",
-    "carplan_jax.evaluation.postprocess": "the hybrid scorer: proposals, rollouts",
-    "carplan_jax.studies.ablate": "the study runner with its tables and CLI",
     "carplan_jax.training.loop": "the training loop with validation, resume, exports",
     "carplan_jax.config.schema": "the config schema, field by field",
     "carplan_jax.cli.main": "every subcommand's argument parsing",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import pathlib
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -67,24 +68,26 @@ def load_table(path: str, like: Any) -> SampleTable:
 
 STORE_VERSION = 1
 # Code whose change makes stored samples stale (hashed into the store key).
-_FINGERPRINT_FILES = (
+FINGERPRINT_FILES = (
     "waymax_lite/synthetic/*.py",
-    "carplan_jax/features.py",
-    "carplan_jax/reference_lines.py",
+    "carplan_jax/features/*.py",
 )
+
+
+def fingerprint_paths() -> list[pathlib.Path]:
+    """The source files `code_fingerprint` hashes (`FINGERPRINT_FILES`)."""
+    root = pathlib.Path(__file__).resolve().parents[2]  # the repository / site root
+    return [p for pattern in FINGERPRINT_FILES for p in sorted(root.glob(pattern))]
 
 
 def code_fingerprint() -> str:
     """A hash of the generator and feature code (part of every store key)."""
     import hashlib  # noqa: PLC0415
-    import pathlib  # noqa: PLC0415
 
-    root = pathlib.Path(__file__).resolve().parents[1]
     h = hashlib.sha256()
-    for pattern in _FINGERPRINT_FILES:
-        for path in sorted(root.glob(pattern)):
-            h.update(path.name.encode())
-            h.update(path.read_bytes())
+    for path in fingerprint_paths():
+        h.update(path.name.encode())
+        h.update(path.read_bytes())
     return h.hexdigest()[:16]
 
 

@@ -1,15 +1,9 @@
-"""Model features and training targets from a `SimulatorState` (jittable).
+"""Model features from a `SimulatorState` (jittable), at any step.
 
 One code path serves training (states at the logged current step) and the closed
 loop (states at any step `t`): `build_features` reads the simulated trajectory up
-to `t` (which equals the log in training), the roadgraph, the traffic lights at
-`t` and the per-scenario reference lines; `build_targets` adds the logged future.
-
-Map pieces: the roadgraph is cut once per scenario into polyline pieces of at most
-`points_per_polyline` points (`prepare_map_polylines`, jittable, cheap enough to
-also run per step); `build_features` keeps the M pieces nearest to the AV.
-Roadgraph samples of one polyline must be contiguous in the roadgraph arrays (as in
-WOMD and waymax_lite's generators); a polyline = a run of equal (id, type).
+to `t` (which equals the log in training), the roadgraph (cut into pieces by
+`map_pieces`), the traffic lights at `t` and the per-scenario reference lines.
 
 All functions take one unbatched state; `jax.vmap` them for batches.
 """
@@ -19,24 +13,17 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from carplan_jax import types
 from carplan_jax.config import FeatureConfig
+from carplan_jax.features import distances
+from carplan_jax.features.map_pieces import MapPolylines, prepare_map_polylines
 from waymax_lite import datatypes, geometry
 
-_BIG = 1e9
+distances.BIG = 1e9
 _ON_ROUTE_DIST = 1.5  # [m] a lane piece on the route line (lanes ~3.5 m apart)
 
-# WOMD roadgraph type -> map class (-1: dropped).
-_MAP_CLASS = np.full((32,), -1, np.int32)
-_MAP_CLASS[0:4] = types.MAP_LANE
-_MAP_CLASS[5:14] = types.MAP_ROAD_LINE
-_MAP_CLASS[14:17] = types.MAP_ROAD_EDGE
-_MAP_CLASS[17] = types.MAP_STOP_SIGN
-_MAP_CLASS[18] = types.MAP_CROSSWALK
-_MAP_CLASS[19] = types.MAP_SPEED_BUMP
-_MAP_CLASS[20] = types.MAP_DRIVEWAY
+
 # WOMD traffic-light state -> TL class.
 _TL_CLASS = np.array(
     [
@@ -65,216 +52,6 @@ _AGENT_CLASS = np.array(
 )
 
 
-# Squared distances: exact, but mostly computed the fast way.
-#
-# The feature definitions compare or rank squared distances written as
-# `jnp.sum((a - b) ** 2, -1)`. XLA evaluates that reduction over the size-2
-# axis without fusing a multiply into the add (bit for bit numpy's dx*dx + dy*dy),
-# but slowly (tens of ns per pair on CPU, most of the feature time). The same sum
-# written elementwise runs 30x faster, yet XLA contracts it into a fused
-# multiply-add, which rounds once instead of twice: the two differ by at most a
-# few units in the last place (relative 2**-22). So every comparison uses the
-# fast value where it lies clearly (relative `_SURE`) on one side of the
-# threshold, and the few others are recomputed with the exact expression: the
-# results equal those of the exact expression everywhere.
-_SURE = 1e-5
-_REFINE_CHUNK = 64
-
-
-def _sq_dist_exact(a: jax.Array, b: jax.Array) -> jax.Array:
-    """`(...)` squared distance of `(..., 2)` points, as the features define it."""
-    return jnp.sum((a - b) ** 2, -1)
-
-
-def _sq_dist_fast(a: jax.Array, b: jax.Array) -> jax.Array:
-    """`_sq_dist_exact` elementwise: within a relative 2**-22 of it."""
-    dx, dy = a[..., 0] - b[..., 0], a[..., 1] - b[..., 1]
-    return dx * dx + dy * dy
-
-
-def _min_sq_dist_fast(
-    points: jax.Array, targets: jax.Array, target_valid: jax.Array
-) -> jax.Array:
-    """`(N,)` nearest squared distance of `(N, 2)` points to valid `(T, 2)` targets.
-
-    Within a relative 2**-22 of the exact value (`_BIG` exactly when no target
-    is valid); one pass over the points per target instead of an `(N, T, 2)` array.
-    """
-
-    def closer(t, best):
-        d2 = _sq_dist_fast(points, targets[t])
-        return jnp.minimum(best, jnp.where(target_valid[t], d2, _BIG))
-
-    init = jnp.full(points.shape[:1], _BIG, points.dtype)
-    return jax.lax.fori_loop(0, targets.shape[0], closer, init, unroll=8)
-
-
-def _min_sq_dist_exact(
-    points: jax.Array, targets: jax.Array, target_valid: jax.Array
-) -> jax.Array:
-    """`_min_sq_dist_fast` with the exact expression (`(N, T, 2)` at once)."""
-    d2 = _sq_dist_exact(points[:, None, :], targets[None])
-    return jnp.where(target_valid[None], d2, _BIG).min(-1)
-
-
-def _refine(values: jax.Array, todo: jax.Array, exact, chunk: int = _REFINE_CHUNK):
-    """`values` with the entries flagged in `todo` replaced by `exact(indices)`.
-
-    Args:
-      values: `(N,)` fast values.
-      todo: `(N,)` bool, the entries to recompute (usually none or a few).
-      exact: `(K,) int indices -> (K,)` exact values (indices < N).
-      chunk: entries recomputed per loop iteration.
-    """
-    n = values.shape[0]
-
-    def pending(carry):
-        return carry[1].any()
-
-    def recompute(carry):
-        vals, left = carry
-        # The first `chunk` flagged entries (top_k: lowest index first among
-        # equals; much cheaper than `jnp.nonzero` on CPU).
-        idx = jax.lax.top_k(left.astype(jnp.float32), min(chunk, n))[1]
-        idx = jnp.where(left[idx], idx, n)
-        vals = vals.at[idx].set(exact(jnp.minimum(idx, n - 1)), mode="drop")
-        return vals, left.at[idx].set(False, mode="drop")
-
-    return jax.lax.while_loop(pending, recompute, (values, todo))[0]
-
-
-def _near_any(
-    points: jax.Array, targets: jax.Array, target_valid: jax.Array, radius2: float
-) -> jax.Array:
-    """`(N,)` exact `min_t sq_dist(points, targets[valid]) <= radius2`."""
-    fast = _min_sq_dist_fast(points, targets, target_valid)
-    unsure = jnp.abs(fast - radius2) <= _SURE * radius2
-    d2 = _refine(
-        fast,
-        unsure,
-        lambda i: _min_sq_dist_exact(points[i], targets, target_valid),
-    )
-    return d2 <= radius2
-
-
-def _exact_where_ranked(fast: jax.Array, k: int, exact) -> jax.Array:
-    """`fast` with exact values wherever they can decide the `k` smallest.
-
-    The `k` smallest entries (ties: lowest index first, as `lax.top_k`) of the
-    result are those of the exact values, and so are their values; entries that
-    cannot be among them keep their fast value. `_BIG` entries are exact.
-
-    Args:
-      fast: `(N,)` values within a relative 2**-22 of the exact ones.
-      k: how many of the smallest matter.
-      exact: `(K,) int indices -> (K,)` exact values.
-    """
-    padded = fast
-    if fast.shape[0] < k:
-        padded = jnp.concatenate([fast, jnp.full((k - fast.shape[0],), _BIG)])
-    kth = -jax.lax.top_k(-padded, k)[0][-1]
-    contender = (fast < _BIG) & (fast <= kth * (1 + _SURE) + 1e-12)
-    return _refine(fast, contender, exact, chunk=k)
-
-
-@struct.dataclass
-class MapPolylines:
-    """Roadgraph cut into pieces, global frame (once per scenario).
-
-    Attributes:
-      xy: `(S, P, 2)` piece points.
-      vec: `(S, P, 2)` vector to the next point of the same polyline.
-      valid: `(S, P)` bool.
-      cls: `(S,)` int32 `types.MAP_*` (-1 = empty slot).
-      lane_id: `(S,)` int32 roadgraph id of the piece.
-    """
-
-    xy: jax.Array
-    vec: jax.Array
-    valid: jax.Array
-    cls: jax.Array
-    lane_id: jax.Array
-
-
-def _map_class(rg_types: jax.Array) -> jax.Array:
-    table = jnp.asarray(_MAP_CLASS)
-    inside = (rg_types >= 0) & (rg_types < table.shape[0])
-    return jnp.where(inside, table[jnp.clip(rg_types, 0, table.shape[0] - 1)], -1)
-
-
-def prepare_map_polylines(
-    state: datatypes.SimulatorState, config: FeatureConfig
-) -> MapPolylines:
-    """Cuts the roadgraph into pieces of <= `points_per_polyline` points.
-
-    Consecutive pieces of one polyline share their boundary point. Samples
-    further than `radius` from every valid logged AV position are dropped first,
-    so the `max_map_pieces` slots are spent near where the AV drives; pieces
-    beyond the cap are dropped (in roadgraph order).
-
-    Args:
-      state: an unbatched state.
-      config: feature caps.
-
-    Returns:
-      `MapPolylines` with `S = max_map_pieces` slots.
-    """
-    state = jax.tree.map(jnp.asarray, state)  # numpy states (host readers) too
-    rg = state.roadgraph_points
-    num_p = config.points_per_polyline
-    cls = _map_class(rg.types)
-    xy = rg.xy
-    sdc = state.object_metadata.sdc_index
-    log = state.log_trajectory
-    av_xy = log.xy[sdc]  # (T, 2)
-    av_valid = log.valid[sdc]
-    near = _near_any(xy, av_xy, av_valid, config.radius**2)
-    valid = rg.valid & (cls >= 0) & near
-    same_prev = (
-        (rg.ids[1:] == rg.ids[:-1])
-        & (rg.types[1:] == rg.types[:-1])
-        & valid[1:]
-        & valid[:-1]
-    )
-    same_prev = jnp.concatenate([jnp.zeros((1,), bool), same_prev])
-    same_next = jnp.concatenate([same_prev[1:], jnp.zeros((1,), bool)])
-    idx = jnp.arange(rg.num_points)
-    is_start = valid & ~same_prev
-    start_idx = jax.lax.cummax(jnp.where(is_start, idx, -1))
-    pos = idx - start_idx
-    step = num_p - 1
-    is_boundary = valid & (is_start | (pos % step == 0))
-    nxt = jnp.concatenate([xy[1:], xy[-1:]], 0)
-    vec = jnp.where(same_next[:, None], nxt - xy, 0.0)
-
-    # Gathered, not scattered (scatters are slow on CPU): piece s starts at its
-    # boundary sample b_s and holds b_s + j (j < P) while those stay in b_s's
-    # polyline; the last, b_s + P - 1, is the next piece's boundary (so pieces
-    # share it).
-    n_pieces = config.max_map_pieces
-    n = rg.num_points
-    piece = jnp.cumsum(is_boundary) - 1
-    start = (
-        jnp.full((n_pieces,), n, jnp.int32)
-        .at[jnp.where(is_boundary, piece, n_pieces)]
-        .set(idx.astype(jnp.int32), mode="drop")
-    )  # (S,) b_s; n = no piece
-    src = start[:, None] + jnp.arange(num_p)[None]  # (S, P)
-    src_c = jnp.minimum(src, n - 1)
-    start_c = jnp.minimum(start, n - 1)
-    out_valid = (
-        (src < n) & valid[src_c] & (start_idx[src_c] == start_idx[start_c][:, None])
-    )
-    out_xy = jnp.where(out_valid[..., None], xy[src_c], 0.0).astype(jnp.float32)
-    out_vec = jnp.where(out_valid[..., None], vec[src_c], 0.0).astype(jnp.float32)
-    has_piece = start < n
-    out_cls = jnp.where(has_piece, cls[start_c], -1).astype(jnp.int32)
-    out_id = jnp.where(has_piece, rg.ids[start_c], -1).astype(jnp.int32)
-    return MapPolylines(
-        xy=out_xy, vec=out_vec, valid=out_valid, cls=out_cls, lane_id=out_id
-    )
-
-
 def _pad_front(x: jax.Array, n: int, fill) -> jax.Array:
     """Pads the last axis of `x` with `n` entries at the front."""
     pad = [(0, 0)] * (x.ndim - 1) + [(n, 0)]
@@ -297,7 +74,7 @@ def _history(traj: datatypes.Trajectory, t: jax.Array, num: int):
     }
 
 
-def _future(traj: datatypes.Trajectory, t: jax.Array, num: int):
+def future(traj: datatypes.Trajectory, t: jax.Array, num: int):
     """Frames t+1..t+num of every object (invalid after the last step)."""
 
     def take(a, fill):
@@ -313,7 +90,7 @@ def _future(traj: datatypes.Trajectory, t: jax.Array, num: int):
     }
 
 
-def _av_pose(traj: datatypes.Trajectory, sdc: jax.Array, t: jax.Array):
+def av_pose(traj: datatypes.Trajectory, sdc: jax.Array, t: jax.Array):
     xy = jnp.stack([traj.x[sdc, t], traj.y[sdc, t]])
     return xy, traj.yaw[sdc, t]
 
@@ -329,7 +106,7 @@ def _projection_index(xy: jax.Array, valid: jax.Array, window: int) -> jax.Array
     Falls back to the globally nearest valid point when no point qualifies.
     """
     n = xy.shape[0]
-    d2 = jnp.where(valid, jnp.sum(xy**2, -1), _BIG)
+    d2 = jnp.where(valid, jnp.sum(xy**2, -1), distances.BIG)
     seg = jnp.concatenate([xy[1:] - xy[:-1], xy[-1:] - xy[-2:-1]], 0)
     seg_ok = jnp.concatenate([valid[1:] & valid[:-1], valid[-1:] & valid[-2:-1]])
     seg_len = jnp.linalg.norm(seg, axis=-1)
@@ -339,7 +116,7 @@ def _projection_index(xy: jax.Array, valid: jax.Array, window: int) -> jax.Array
     first = jnp.argmax(near)
     idx = jnp.arange(n)
     in_window = (idx >= first) & (idx < first + window)
-    local = jnp.argmin(jnp.where(in_window, d2, _BIG))
+    local = jnp.argmin(jnp.where(in_window, d2, distances.BIG))
     return jnp.where(near.any(), local, jnp.argmin(d2))
 
 
@@ -371,7 +148,7 @@ def _resample_line(
     )
     s0 = arc[i0] + along * jnp.where(seg_ok, seg_len, 0.0)
     proj = xy[i0] + along * jnp.where(seg_ok, seg, 0.0)
-    offset = jnp.where(valid.any(), jnp.linalg.norm(proj), _BIG)
+    offset = jnp.where(valid.any(), jnp.linalg.norm(proj), distances.BIG)
     s_max = jnp.max(jnp.where(valid, arc, -1.0))
     # Strictly increasing sample positions for interp: invalid points far away.
     key = jnp.where(valid, arc, s_max + 1e6 + jnp.arange(n, dtype=arc.dtype))
@@ -401,12 +178,12 @@ def _select_reference_lines(
     on_route = reference_lines.on_route[..., 0] & reference_lines.valid.any(-1)
     usable = (offset <= config.ref_max_offset) & valid.any(-1)
     # On-route lines first, then by distance to the AV.
-    score = jnp.where(usable, offset - jnp.where(on_route, 1e4, 0.0), _BIG)
+    score = jnp.where(usable, offset - jnp.where(on_route, 1e4, 0.0), distances.BIG)
     num = config.num_ref_lines
     n_in = score.shape[0]
     if n_in < num:
         pad = num - n_in
-        score = jnp.concatenate([score, jnp.full((pad,), _BIG)])
+        score = jnp.concatenate([score, jnp.full((pad,), distances.BIG)])
         pts = jnp.concatenate([pts, jnp.zeros((pad,) + pts.shape[1:])])
         vec = jnp.concatenate([vec, jnp.zeros((pad,) + vec.shape[1:])])
         valid = jnp.concatenate([valid, jnp.zeros((pad,) + valid.shape[1:], bool)])
@@ -457,12 +234,12 @@ def _pieces_on_route(
         pts = stored_xy[p]
         dh = jnp.abs(geometry.wrap_angle(center[:, None, 2] - head[p][None]))
         aligned = route[p][None] & (dh <= np.pi / 4)  # (M, Q0)
-        fast = _sq_dist_fast(center[:, None, :2], pts[None]).reshape(-1)
-        unsure = aligned.reshape(-1) & (jnp.abs(fast - r2) <= _SURE * r2)
-        d2 = _refine(
+        fast = distances.sq_dist_fast(center[:, None, :2], pts[None]).reshape(-1)
+        unsure = aligned.reshape(-1) & (jnp.abs(fast - r2) <= distances.SURE * r2)
+        d2 = distances.refine(
             fast,
             unsure,
-            lambda k: _sq_dist_exact(center[k // num_q, :2], pts[k % num_q]),
+            lambda k: distances.sq_dist_exact(center[k // num_q, :2], pts[k % num_q]),
         ).reshape(aligned.shape)
         return (aligned & (d2 <= r2)).any(-1)
 
@@ -509,7 +286,7 @@ def build_features(
     traj = state.sim_trajectory
     meta = state.object_metadata
     sdc = meta.sdc_index
-    origin, yaw0 = _av_pose(traj, sdc, t)
+    origin, yaw0 = av_pose(traj, sdc, t)
 
     # AV current state.
     tp = jnp.maximum(t - 1, 0)
@@ -532,13 +309,13 @@ def build_features(
     cur_xy = hist["xy"][:, -1]
     dist = jnp.linalg.norm(cur_xy - origin, axis=-1)
     cand = cur_valid & ~meta.is_sdc & meta.is_valid & (dist <= config.radius)
-    score = jnp.where(cand, dist, _BIG)
+    score = jnp.where(cand, dist, distances.BIG)
     n_obj = score.shape[0]
     num_a = config.num_agents
     if n_obj < num_a:
-        score = jnp.concatenate([score, jnp.full((num_a - n_obj,), _BIG)])
+        score = jnp.concatenate([score, jnp.full((num_a - n_obj,), distances.BIG)])
     _, sel = jax.lax.top_k(-score, num_a)
-    sel_ok = score[sel] < _BIG
+    sel_ok = score[sel] < distances.BIG
     sel_c = jnp.clip(sel, 0, n_obj - 1)
     a_valid = hist["valid"][sel_c] & sel_ok[:, None]
     a_xy = geometry.to_frame(hist["xy"][sel_c], origin, yaw0)
@@ -552,10 +329,12 @@ def build_features(
     mp = map_polylines
     m_xy = geometry.to_frame(mp.xy, origin, yaw0)
     m_vec = geometry.rotate(mp.vec, -yaw0)
-    p_d2 = jnp.where(mp.valid, jnp.sum(m_xy**2, -1), _BIG)
+    p_d2 = jnp.where(mp.valid, jnp.sum(m_xy**2, -1), distances.BIG)
     piece_d2 = p_d2.min(-1)
     piece_ok = (mp.cls >= 0) & (piece_d2 <= config.radius**2)
-    _, msel = jax.lax.top_k(-jnp.where(piece_ok, piece_d2, _BIG), config.num_polylines)
+    _, msel = jax.lax.top_k(
+        -jnp.where(piece_ok, piece_d2, distances.BIG), config.num_polylines
+    )
     msel_ok = piece_ok[msel]
     m_valid = mp.valid[msel] & msel_ok[:, None]
     m_xy = jnp.where(m_valid[..., None], m_xy[msel], 0.0)
@@ -612,200 +391,6 @@ def build_features(
         ref_vec=ref_vec,
         ref_valid=ref_valid,
         ref_on_route=ref_on_route,
-    )
-
-
-def build_targets(
-    state: datatypes.SimulatorState,
-    reference_lines: datatypes.Paths,
-    config: FeatureConfig,
-    *,
-    t: jax.Array | int | None = None,
-    map_polylines: MapPolylines | None = None,
-    features: types.Features | None = None,
-) -> types.Targets:
-    """Training targets at step `t` from the logged future (jittable, unbatched).
-
-    Args:
-      state, reference_lines, config, t, map_polylines: as `build_features`.
-      features: `build_features(...)` of the same arguments (recomputed if None);
-        the agent, map and reference-line slots of the targets follow it.
-
-    Returns:
-      `types.Targets` in the AV frame at `t`.
-    """
-    state = jax.tree.map(jnp.asarray, state)
-    t = state.timestep if t is None else jnp.asarray(t, jnp.int32)
-    if features is None:
-        features = build_features(
-            state, reference_lines, config, t=t, map_polylines=map_polylines
-        )
-    num_t = config.num_future
-    log = state.log_trajectory
-    sdc = state.object_metadata.sdc_index
-    origin, yaw0 = _av_pose(state.sim_trajectory, sdc, t)
-    fut = _future(log, t, num_t)
-
-    def to_local(i):
-        xy = geometry.to_frame(fut["xy"][i], origin, yaw0)
-        yaw = geometry.wrap_angle(fut["yaw"][i] - yaw0)
-        vel = geometry.rotate(fut["vel"][i], -yaw0)
-        out = jnp.concatenate([xy, yaw[..., None], vel], -1)
-        valid = fut["valid"][i]
-        return jnp.where(valid[..., None], out, 0.0), valid
-
-    av_future, av_valid = to_local(sdc)
-    idx = features.agent_index
-    ag_future, ag_valid = to_local(jnp.clip(idx, 0, log.num_objects - 1))
-    ag_valid = ag_valid & (idx >= 0)[:, None]
-    ag_future = jnp.where(ag_valid[..., None], ag_future, 0.0)
-
-    disp_agent = ag_future[..., :2] - av_future[None, :, :2]
-    disp_agent_valid = ag_valid & av_valid[None]
-    disp_map = features.map_center[:, None, :2] - av_future[None, :, :2]
-    disp_map_valid = features.map_mask[:, None] & av_valid[None]
-
-    edges = _road_edges_near_path(
-        state,
-        av_xy=jnp.concatenate([jnp.zeros((1, 2)), av_future[:, :2]], 0),
-        av_valid=jnp.concatenate([jnp.ones((1,), bool), av_valid]),
-        origin=origin,
-        yaw=yaw0,
-        config=config,
-    )
-    return types.Targets(
-        av_future=av_future,
-        av_future_valid=av_valid,
-        agent_future=ag_future,
-        agent_future_valid=ag_valid,
-        disp_agent=jnp.where(disp_agent_valid[..., None], disp_agent, 0.0),
-        disp_agent_valid=disp_agent_valid,
-        disp_map=jnp.where(disp_map_valid[..., None], disp_map, 0.0),
-        disp_map_valid=disp_map_valid,
-        ref_projection=ref_projection(features, av_future, av_valid, config),
-        **edges,
-    )
-
-
-def ref_projection(
-    features: types.Features,
-    av_future: jax.Array,
-    av_future_valid: jax.Array,
-    config: FeatureConfig,
-) -> jax.Array:
-    """`(R, 2)` (s, d) of the last valid AV future point on each reference line.
-
-    s = arc length along the line of its nearest point, d = the distance to it;
-    `_BIG` for invalid lines or without a valid future (PLUTO's target rule).
-    """
-    num_t = av_future.shape[-2]
-    last = jnp.max(jnp.where(av_future_valid, jnp.arange(num_t), -1))
-    goal = av_future[jnp.maximum(last, 0), :2]
-    d2 = jnp.where(
-        features.ref_valid, jnp.sum((features.ref_pos - goal) ** 2, -1), _BIG
-    )
-    j = jnp.argmin(d2, -1)
-    s = j.astype(jnp.float32) * config.ref_spacing
-    d = jnp.sqrt(jnp.min(d2, -1))
-    ok = features.ref_mask & (last >= 0)
-    return jnp.where(ok[:, None], jnp.stack([s, d], -1), _BIG)
-
-
-def _road_edges_near_path(
-    state: datatypes.SimulatorState,
-    *,
-    av_xy: jax.Array,
-    av_valid: jax.Array,
-    origin: jax.Array,
-    yaw: jax.Array,
-    config: FeatureConfig,
-) -> dict[str, jax.Array]:
-    """The `num_edge_points` road-edge samples nearest the AV's logged path.
-
-    The drivable-area loss (`training.drivable`) measures plans against them,
-    with the offroad metric's side rule: the edge direction and, at a polyline's
-    corner, the previous sample's direction (`edge_dir_prev`, 0 when the previous
-    array entry belongs to another polyline). A polyline's last sample takes the
-    direction of its last segment (the metric gives it none).
-
-    Args:
-      state: the unbatched state.
-      av_xy: `(T', 2)` AV-frame path points (current + future); `av_valid (T',)`.
-      origin, yaw: the AV pose (global).
-      config: feature caps.
-
-    Returns:
-      Targets fields `edge_xy`, `edge_dir`, `edge_dir_prev` `(E, 2)` (AV frame)
-      and `edge_valid (E,)`.
-    """
-    rg = state.roadgraph_points
-    is_edge = rg.valid & ((rg.types == 15) | (rg.types == 16))
-    xy = geometry.to_frame(rg.xy, origin, yaw)  # (Rg, 2)
-    path, path_ok = av_xy[::4], av_valid[::4]  # (T'/4, 2)
-    num_e = config.num_edge_points
-    d2 = _exact_where_ranked(
-        jnp.where(is_edge, _min_sq_dist_fast(xy, path, path_ok), _BIG),
-        num_e,
-        lambda i: _min_sq_dist_exact(xy[i], path, path_ok),
-    )
-    if d2.shape[0] < num_e:
-        d2 = jnp.concatenate([d2, jnp.full((num_e - d2.shape[0],), _BIG)])
-    _, sel = jax.lax.top_k(-d2, num_e)
-    sel = jnp.sort(sel)  # roadgraph order: independent of distance ties
-    ok = d2[sel] < _BIG
-    sel = jnp.clip(sel, 0, rg.num_points - 1)
-    prev = jnp.maximum(sel - 1, 0)
-    same = (rg.ids[prev] == rg.ids[sel]) & (sel > 0)
-    dirs = geometry.rotate(rg.dir_xy, -yaw)
-    m = ok[:, None]
-    d_prev = jnp.where(m & same[:, None], dirs[prev], 0.0)
-    # A polyline's last sample has no direction (the metric scores it 0 = on the
-    # edge, which as a cost would charge a full circle radius on either side):
-    # use the previous segment's.
-    d_sel = dirs[sel]
-    d_sel = jnp.where(jnp.sum(d_sel**2, -1, keepdims=True) > 1e-12, d_sel, d_prev)
-    return {
-        "edge_xy": jnp.where(m, xy[sel], 0.0),
-        "edge_dir": jnp.where(m, d_sel, 0.0),
-        "edge_dir_prev": d_prev,
-        "edge_valid": ok,
-    }
-
-
-def build_batch_item(
-    state: datatypes.SimulatorState,
-    reference_lines: datatypes.Paths,
-    config: FeatureConfig,
-    *,
-    t: jax.Array | int | None = None,
-) -> types.Batch:
-    """Features and targets of one state (unbatched `types.Batch`)."""
-    feats = build_features(state, reference_lines, config, t=t)
-    return types.Batch(
-        features=feats,
-        targets=build_targets(state, reference_lines, config, t=t, features=feats),
-    )
-
-
-def dummy_targets(config: FeatureConfig) -> types.Targets:
-    """All-invalid targets of the configured shapes (numpy)."""
-    t, na, m = config.num_future, config.num_agents, config.num_polylines
-    r, e = config.num_ref_lines, config.num_edge_points
-    z = np.zeros
-    return types.Targets(
-        av_future=z((t, 5), np.float32),
-        av_future_valid=z((t,), bool),
-        agent_future=z((na, t, 5), np.float32),
-        agent_future_valid=z((na, t), bool),
-        disp_agent=z((na, t, 2), np.float32),
-        disp_agent_valid=z((na, t), bool),
-        disp_map=z((m, t, 2), np.float32),
-        disp_map_valid=z((m, t), bool),
-        ref_projection=z((r, 2), np.float32),
-        edge_xy=z((e, 2), np.float32),
-        edge_dir=z((e, 2), np.float32),
-        edge_dir_prev=z((e, 2), np.float32),
-        edge_valid=z((e,), bool),
     )
 
 

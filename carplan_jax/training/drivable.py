@@ -2,7 +2,7 @@
 
 PLUTO samples an ESDF raster of the drivable area; here the signed distance is
 measured directly against the road-edge samples kept in the targets
-(`features._road_edges_near_path`), with the same side rule as the offroad metric
+(`features.targets`), with the same side rule as the offroad metric
 (`waymax_lite.metrics.signed_distance_to_road_edge`): the nearest edge sample, the
 sign of `cross(q - p, dir)` (drivable side on the left of the edge direction),
 and at a polyline's corner the previous sample's direction if it gives the

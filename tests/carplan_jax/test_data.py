@@ -301,3 +301,21 @@ def test_training_never_reads_the_held_out_splits():
     for split in ("synthetic-val", "synthetic-test", "synthetic-dev"):
         with pytest.raises(data.DataError, match="never"):
             data.generate_states([0], split=split)
+
+
+def test_the_store_key_hashes_the_generator_and_feature_code():
+    from carplan_jax.data import store
+
+    paths = store.fingerprint_paths()
+    names = {(p.parent.name, p.name) for p in paths}
+    # Every pattern matches files (a moved module would silently drop out).
+    assert ("features", "build.py") in names
+    assert ("features", "reference_lines.py") in names
+    assert ("synthetic", "scenario.py") in names and (
+        "synthetic",
+        "traffic.py",
+    ) in names
+    for pattern in store.FINGERPRINT_FILES:
+        folder = pattern.split("/")[-2]
+        assert any(p.parent.name == folder for p in paths), pattern
+    assert len(store.code_fingerprint()) == 16

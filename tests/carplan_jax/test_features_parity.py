@@ -33,6 +33,8 @@ import scenes
 from carplan_jax import config as C
 from carplan_jax import data
 from carplan_jax.features import build as F
+from carplan_jax.features import distances as D
+from carplan_jax.features import map_pieces as M
 from carplan_jax.features import reference_lines as RL
 from waymax_lite import geometry
 
@@ -169,7 +171,7 @@ def _scene_sets(example_path=None, scenario_path=None) -> dict[str, list]:
 
 def _digests(sets: dict[str, list], config_name: str) -> dict[str, str]:
     fc = C.load_config(config_name).features
-    prepare = jax.jit(jax.vmap(lambda s: F.prepare_map_polylines(s, fc)))
+    prepare = jax.jit(jax.vmap(lambda s: M.prepare_map_polylines(s, fc)))
     out = {}
     for name, states in sets.items():
         items = data.SampleBuilder(fc, chunk=len(states), fixed_chunk=True)(states)
@@ -205,7 +207,7 @@ def test_outputs_equal_the_reference_implementation(
 
 def _plain_min_sq_dist(points, targets, valid):
     d2 = jnp.sum((points[:, None, :] - targets[None]) ** 2, -1)
-    return jnp.where(valid[None], d2, F._BIG).min(-1)
+    return jnp.where(valid[None], d2, D.BIG).min(-1)
 
 
 @pytest.fixture(params=["as_compiled", "rounded_apart"])
@@ -218,14 +220,14 @@ def fast_rounding(request, monkeypatch):
     survive, so that a comparison trusting the fast value fails these tests.
     """
     if request.param == "rounded_apart":
-        exact = F._sq_dist_exact
+        exact = D.sq_dist_exact
 
         def apart(a, b):
             d2 = exact(a, b)
             bits = jax.lax.bitcast_convert_type(d2, jnp.int32)
             return d2 * (1 + 2.0**-22 * ((bits % 3) - 1).astype(d2.dtype))
 
-        monkeypatch.setattr(F, "_sq_dist_fast", apart)
+        monkeypatch.setattr(D, "sq_dist_fast", apart)
     return request.param
 
 
@@ -241,7 +243,7 @@ def test_near_any_equals_the_plain_reduction_on_its_threshold(fast_rounding):
     # Thresholds equal to some points' exact values: those points are exactly on
     # the boundary, where a differently rounded value would flip the answer.
     for radius2 in np.sort(exact)[[100, 1000, 2500]]:
-        near = jax.jit(lambda p, t, v, r=float(radius2): F._near_any(p, t, v, r))(
+        near = jax.jit(lambda p, t, v, r=float(radius2): D.near_any(p, t, v, r))(
             points, targets, valid
         )
         np.testing.assert_array_equal(np.asarray(near), exact <= radius2)
@@ -251,7 +253,7 @@ def test_near_any_equals_the_plain_reduction_on_its_threshold(fast_rounding):
 def test_refine_recomputes_every_flagged_entry_in_chunks():
     values = jnp.arange(10.0)
     todo = jnp.asarray([1, 0, 1, 1, 0, 1, 1, 1, 0, 1], bool)
-    got = F._refine(values, todo, lambda i: -i.astype(jnp.float32), chunk=3)
+    got = D.refine(values, todo, lambda i: -i.astype(jnp.float32), chunk=3)
     want = np.where(np.asarray(todo), -np.arange(10.0), np.arange(10.0))
     np.testing.assert_array_equal(np.asarray(got), want)
 
@@ -271,16 +273,16 @@ def test_ranked_values_select_the_plain_top_k_with_ties(k, fast_rounding):
     targets = np.concatenate([[[0.0, 0.0]], rng.uniform(300, 400, (20, 2))])
     targets, valid = targets.astype(np.float32), np.ones(21, bool)
     keep = rng.random(len(points)) < 0.95
-    exact = jnp.where(keep, _plain_min_sq_dist(points, targets, valid), F._BIG)
+    exact = jnp.where(keep, _plain_min_sq_dist(points, targets, valid), D.BIG)
 
     def ranked(points, targets, valid, keep):
-        fast = jnp.where(keep, F._min_sq_dist_fast(points, targets, valid), F._BIG)
-        return F._exact_where_ranked(
+        fast = jnp.where(keep, D.min_sq_dist_fast(points, targets, valid), D.BIG)
+        return D.exact_where_ranked(
             fast, k, lambda i: _plain_min_sq_dist(points[i], targets, valid)
         )
 
     d2 = jax.jit(ranked)(points, targets, valid, keep)
-    pad = lambda x: jnp.concatenate([x, jnp.full((max(k - x.shape[0], 0),), F._BIG)])
+    pad = lambda x: jnp.concatenate([x, jnp.full((max(k - x.shape[0], 0),), D.BIG)])
     assert len(points) < 5000
     got_v, got_i = jax.lax.top_k(-pad(d2), k)
     want_v, want_i = jax.lax.top_k(-pad(exact), k)
@@ -334,7 +336,7 @@ def _scatter_map_polylines(state, config):
     """`prepare_map_polylines` as scatters (the formulation it replaces)."""
     rg = state.roadgraph_points
     num_p = config.points_per_polyline
-    cls = F._map_class(rg.types)
+    cls = M._map_class(rg.types)
     xy = rg.xy
     sdc = state.object_metadata.sdc_index
     log = state.log_trajectory
@@ -370,7 +372,7 @@ def _scatter_map_polylines(state, config):
     out_vec = out_vec.at[second, step].set(vec, mode="drop")
     out_valid = out_valid.at[second, step].set(valid, mode="drop")
     first = jnp.where(is_boundary, piece, n)
-    return F.MapPolylines(
+    return M.MapPolylines(
         xy=out_xy,
         vec=out_vec,
         valid=out_valid,
@@ -396,7 +398,7 @@ def test_gathered_map_pieces_equal_the_scatter_formulation(
     states = [scenes.make_scene(yaw=0.3), data.generate_states([7])[0]]
     for state in states:
         state = jax.tree.map(jnp.asarray, state)
-        got = jax.jit(F.prepare_map_polylines, static_argnums=1)(state, fc)
+        got = jax.jit(M.prepare_map_polylines, static_argnums=1)(state, fc)
         want = jax.jit(_scatter_map_polylines, static_argnums=1)(state, fc)
         for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
