@@ -129,11 +129,11 @@ def test_summarize_seed_stats_deltas_and_table():
 
 
 def test_tables_differ_only_in_their_switches():
-    cfg = lambda sets: train.config_to_dict(config.load_config("cpu", list(sets)))  # noqa: E731
+    cfg = lambda sets: config.to_dict(config.load_config("cpu", list(sets)))  # noqa: E731
     for table in ablate.TABLES.values():
         ref = cfg(table.variants[table.reference])
         for name, sets in table.variants.items():
-            diff = train.config_differences(ref, cfg(sets))
+            diff = config.differences(ref, cfg(sets))
             assert all(k.startswith("model.") for k, _, _ in diff), (name, diff)
             assert (name == table.reference) == (not diff), (name, diff)
     with pytest.raises(ValueError, match="unknown table"):
@@ -192,7 +192,7 @@ def _exported_run(path: pathlib.Path, cfg, *, done: bool = True) -> pathlib.Path
     from carplan_jax import checkpointing, policy  # noqa: PLC0415
 
     params = policy.init_train(jax.random.key(3), cfg)
-    checkpointing.export_policy(params, path, train.config_to_dict(cfg))
+    checkpointing.export_policy(params, path, config.to_dict(cfg))
     events = [
         {"step": 2, "event": "train", "steps_per_s": 0.5},
         {"step": 4, "event": "train", "steps_per_s": 1.0},

@@ -355,7 +355,7 @@ def test_train_loop_logs_checkpoints_validates_and_exports(tmp_path):
     # keep_last=3 of {4, 8, 12}; every one of them carries a validation metric.
     assert checkpointing.all_steps(mngr) == [4, 8, 12]
     assert checkpointing.best_step(mngr) == 12
-    assert checkpointing.restore_config(mngr, 12) == train.config_to_dict(config)
+    assert checkpointing.restore_config(mngr, 12) == _config.to_dict(config)
     mngr.close()
     params, cfg = checkpointing.load_policy(tmp_path / "policy")
     assert set(params) == {"kernel", "bias"}
@@ -955,8 +955,8 @@ def test_cli_reports_an_unreadable_data_path(tmp_path, capsys):
 def test_cli_config_mismatch_message_names_keys():
     from carplan_jax import config as _config
 
-    saved = train.config_to_dict(_config.load_config("tiny", []))
-    current = train.config_to_dict(
+    saved = _config.to_dict(_config.load_config("tiny", []))
+    current = _config.to_dict(
         _config.load_config("tiny", ["model.dim=32", "train.num_steps=99"])
     )
     with pytest.raises(
@@ -964,7 +964,7 @@ def test_cli_config_mismatch_message_names_keys():
     ):
         train.check_resume_config(saved, current)
     notes = train.check_resume_config(
-        saved, train.config_to_dict(_config.load_config("tiny", ["train.num_steps=99"]))
+        saved, _config.to_dict(_config.load_config("tiny", ["train.num_steps=99"]))
     )
     assert notes == ["train.num_steps: 10 -> 99"]
     assert _config.PRESETS
