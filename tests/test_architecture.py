@@ -20,7 +20,7 @@ PACKAGES = ("carplan_jax", "waymax_lite", "configs")
 LONG_MODULES = {
     "carplan_jax.training.loop": "the training loop with validation, resume, exports",
     "carplan_jax.config.schema": "the config schema, field by field",
-    "carplan_jax.cli.main": "every subcommand's argument parsing",
+    "carplan_jax.cli.commands": "every subcommand's argument parsing",
     "waymax_lite.agents": "the IDM agent with its lead search and both protocols",
     "waymax_lite.datatypes": "the documented data model, field by field",
     "waymax_lite.nuplan": "the nuPlan closed-loop score (CLS) and its terms",

@@ -1,5 +1,6 @@
-"""The `carplan` command line: `main` (train, eval, export, demo, ablate)."""
+"""The `carplan` command line: `main` (train, eval, export, demo, ablate) in `commands`,
+`carplan train` in `train`."""
 
-from carplan_jax.cli.main import main
+from carplan_jax.cli.commands import main
 
 __all__ = ["main"]

@@ -2,6 +2,6 @@
 
 import sys
 
-from carplan_jax.cli.main import main
+from carplan_jax.cli.commands import main
 
 sys.exit(main())

@@ -10,7 +10,7 @@ import pytest
 
 from carplan_jax import checkpointing, evaluation, policy
 from carplan_jax import config as _config
-from carplan_jax.cli import main as cli
+from carplan_jax.cli import commands as cli
 from carplan_jax.evaluation import postprocess
 from waymax_lite import cli as wl_cli
 from waymax_lite import datatypes, results, rollout, synthetic

@@ -367,7 +367,7 @@ def test_train_loop_logs_checkpoints_validates_and_exports(tmp_path):
 def test_export_command_exports_the_selected_or_a_given_step_of_a_stopped_run(
     tmp_path, capsys
 ):
-    from carplan_jax.cli import main as cli  # noqa: PLC0415
+    from carplan_jax.cli import commands as cli  # noqa: PLC0415
 
     config = ToyConfig()
     run = tmp_path / "run"
