@@ -158,10 +158,11 @@ def compare_results(
     """
     pairs = paired_runs(new, reference, run=run, ref_run=ref_run)
     if not pairs:
-        names = lambda p: sorted({f"{r['name']} [{r['agents']}]" for r in p["runs"]})  # noqa: E731
+        names = lambda p: sorted({r["name"] for r in p["runs"]})  # noqa: E731
         raise ValueError(
             f"no runs to pair (run={run!r}, ref_run={ref_run!r}); the new file has "
-            f"{names(new)}, the reference {names(reference)}"
+            f"runs {names(new)}, the reference {names(reference)} (pass these names; "
+            "each is paired per agents mode)"
         )
     out = []
     for a, b in pairs:

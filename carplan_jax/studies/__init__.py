@@ -1,6 +1,13 @@
-"""Studies over many runs: the ablation (`ablate`), its tables (`tables`), and the
-closed-loop dev learning curves of any runs (`curves`)."""
+"""Studies over many runs: the ablation (`ablate`), its tables (`tables`) and
+pictures (`plots`), and the closed-loop dev learning curves of any runs (`curves`,
+also `python -m carplan_jax.studies.curves`). Submodules load on first use."""
 
-from carplan_jax.studies import ablate, curves, tables
+import importlib
 
-__all__ = ["ablate", "curves", "tables"]
+__all__ = ["ablate", "curves", "plots", "tables"]
+
+
+def __getattr__(name):
+    if name in __all__:
+        return importlib.import_module(f"carplan_jax.studies.{name}")
+    raise AttributeError(f"module 'carplan_jax.studies' has no attribute {name!r}")
