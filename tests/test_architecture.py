@@ -152,10 +152,9 @@ def _private_uses(module: str) -> list[str]:
         if isinstance(node, (ast.Import, ast.ImportFrom)):
             for alias in node.names:
                 if isinstance(node, ast.Import):
-                    full = alias.name
+                    # `import a.b` binds `a`; `import a.b as c` binds `c` to `a.b`.
                     local = alias.asname or alias.name.split(".")[0]
-                    if alias.asname is None:
-                        full = local
+                    full = alias.name if alias.asname else local
                 else:
                     full = f"{node.module}.{alias.name}"
                     local = alias.asname or alias.name

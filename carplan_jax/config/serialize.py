@@ -134,7 +134,4 @@ def from_saved(data: dict[str, Any]) -> ExperimentConfig:
     Keeps the sections `PLANNING_SECTIONS` (missing fields take their
     defaults, so configs saved by older code load) and ignores the others.
     """
-    known = {f.name for f in dataclasses.fields(ExperimentConfig)}
-    return from_dict(
-        {k: v for k, v in data.items() if k in known and k in PLANNING_SECTIONS}
-    )
+    return from_dict({k: v for k, v in data.items() if k in PLANNING_SECTIONS})

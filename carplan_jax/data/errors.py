@@ -29,6 +29,3 @@ class DataError(_io_errors.DataError):
         super().__init__(reason, path, record, field)
         if path is None and record is None and field is None:
             self.args = (reason,)
-
-    def __reduce__(self):
-        return DataError, (self.reason, self.path, self.record, self.field)

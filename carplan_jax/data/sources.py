@@ -109,7 +109,7 @@ def _generate_one(args: tuple[str, int, Any]):
 
 
 # Splits training must never read (`synthetic-dev` only through
-# `evaluate.dev_scenarios`, for closed-loop checkpoint selection).
+# `evaluation.dev_scenarios`, for closed-loop checkpoint selection).
 NEVER_TRAIN_SPLITS = (BENCHMARK_SPLIT, "synthetic-test", "synthetic-dev")
 
 

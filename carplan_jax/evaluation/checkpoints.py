@@ -20,8 +20,8 @@ def load_checkpoint(
     `{'policy': ..., 'predictor': ... | None}` (None when the export has none),
     which `carplan_actor` / `evaluate_carplan` accept.
     """
-    params, config = policy.load(path)
+    export = policy.export_dir(path)
+    params, config = policy.load(export)
     if predictor:
-        head = checkpointing.load_predictor(policy.export_dir(path))
-        params = {"policy": params, "predictor": head}
+        params = {"policy": params, "predictor": checkpointing.load_predictor(export)}
     return params, config

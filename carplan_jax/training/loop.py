@@ -61,12 +61,12 @@ __all__ = [
 ]
 
 # With closed-loop validation the best checkpoint has the highest dev AR[95:75]
-# (ties: lower OR); see `evaluate.SELECT_KEY`.
+# (ties: lower OR); see `evaluation.SELECT_KEY`.
 CLOSED_LOOP_SELECT = "dev/select"
 # Config sections whose change between a checkpoint and the current run breaks the
-# restored parameters or their meaning; other sections (train, optim, name) may
-# change on resume (e.g. more steps).
-_STRICT_SECTIONS = ("model", "features", "loss")
+# restored parameters or their meaning (the sections a saved policy plans with);
+# other sections (train, optim, name) may change on resume (e.g. more steps).
+_STRICT_SECTIONS = _config.PLANNING_SECTIONS
 
 
 class TrainingError(RuntimeError):

@@ -319,3 +319,16 @@ def test_the_store_key_hashes_the_generator_and_feature_code():
         folder = pattern.split("/")[-2]
         assert any(p.parent.name == folder for p in paths), pattern
     assert len(store.code_fingerprint()) == 16
+
+
+def test_the_pipeline_error_is_a_reader_error_and_survives_pickling():
+    import pickle
+
+    from waymax_lite import io
+
+    err = pickle.loads(pickle.dumps(data.DataError("broken shard 3")))
+    assert type(err) is data.DataError and isinstance(err, io.DataError)
+    assert str(err) == "broken shard 3"
+    located = pickle.loads(pickle.dumps(data.DataError("bad", "s.npz", 1, "x")))
+    assert type(located) is data.DataError
+    assert str(located) == "s.npz: record 1: field 'x': bad"

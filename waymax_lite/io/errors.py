@@ -32,7 +32,7 @@ class DataError(ValueError):
         super().__init__(_format(reason, self.path, record, field))
 
     def __reduce__(self):  # keeps the fields through pickling (worker processes)
-        return DataError, (self.reason, self.path, self.record, self.field)
+        return type(self), (self.reason, self.path, self.record, self.field)
 
 
 def _format(reason, path, record, field) -> str:
