@@ -210,3 +210,25 @@ def test_embedding_imports_no_training_code(forbidden):
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+def test_project_files_are_resolved_from_one_root():
+    # A module that finds files relative to its own location breaks when it
+    # moves inside the package; `carplan_jax.paths.ROOT` is the one place.
+    own = [
+        m
+        for m, path in MODULES.items()
+        if m.startswith("carplan_jax.")
+        and m != "carplan_jax.paths"
+        and ".parents[" in path.read_text()
+    ]
+    assert own == []
+    from carplan_jax import paths
+    from carplan_jax.cli import commands
+    from carplan_jax.data import store, stream
+
+    assert (paths.ROOT / "carplan_jax" / "paths.py").is_file()
+    assert (commands.SHIPPED_CHECKPOINT / "config.json").is_file()
+    for pattern in stream._DECODER_FILES:
+        assert list(paths.ROOT.glob(pattern)), pattern
+    assert store.fingerprint_paths()

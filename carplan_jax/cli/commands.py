@@ -23,9 +23,10 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
+from carplan_jax import paths
 from waymax_lite import datatypes, nuplan, results
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = paths.ROOT
 SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "carplan_cpu"
 
 

@@ -21,6 +21,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from carplan_jax import paths
 from carplan_jax.data.errors import DataError
 from carplan_jax.data.schedule import HOLDOUT_SIZE, TRAIN_SPLIT
 from carplan_jax.data.sources import tree_index, worker_builder
@@ -76,8 +77,9 @@ FINGERPRINT_FILES = (
 
 def fingerprint_paths() -> list[pathlib.Path]:
     """The source files `code_fingerprint` hashes (`FINGERPRINT_FILES`)."""
-    root = pathlib.Path(__file__).resolve().parents[2]  # the repository / site root
-    return [p for pattern in FINGERPRINT_FILES for p in sorted(root.glob(pattern))]
+    return [
+        p for pattern in FINGERPRINT_FILES for p in sorted(paths.ROOT.glob(pattern))
+    ]
 
 
 def code_fingerprint() -> str:

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from carplan_jax import paths
 from carplan_jax.data import sources as _sources
 from carplan_jax.data import store as _store
 
@@ -378,7 +379,7 @@ def feature_cache(
 
     sizes = file_sizes(spec, cache_dir)
     h = hashlib.sha256()
-    root_dir = pathlib.Path(__file__).resolve().parents[1]
+    root_dir = paths.ROOT
     for pattern in _DECODER_FILES:
         for path in sorted(_glob.glob(str(root_dir / pattern))):
             h.update(pathlib.Path(path).read_bytes())

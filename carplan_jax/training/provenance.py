@@ -16,10 +16,12 @@ import subprocess
 import sys
 from typing import Any
 
+from carplan_jax import paths
+
 __all__ = ["code_version", "collect", "cpu_model"]
 
 _PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy")
-_ROOT = pathlib.Path(__file__).resolve().parents[1]
+_ROOT = paths.ROOT
 
 
 def _git(*args: str) -> str | None:
