@@ -3,7 +3,8 @@ loop on the same scenes, and tabulated with seed spread and paired bootstrap CIs
 
     carplan ablate --table A --config cpu --seeds 0,1,2 --workdir runs/ablate_A
                    [--steps N] [--set k=v ...] [--data synthetic-val] [--num N]
-                   [--agents both] [--variants Baseline,CarPLAN] [--report-only]
+                   [--agents both] [--post-process both] [--variants Baseline,CarPLAN]
+                   [--report-only]
                    [--adopt CarPLAN:0=checkpoints/carplan_cpu] [--plots]
 
 Every variant of a table shares the preset, the `--set` overrides, the data,
@@ -15,6 +16,9 @@ The budget per run is therefore equal by construction. Layout:
                                          closed-loop results (waymax_lite.results
                                          schema, per-scenario values) of the policy
                                          selected by the run's own validation
+    workdir/<variant>/seed<k>/eval_<agents>_pp.json
+                                         the same policy with the hybrid
+                                         post-processing (`--post-process`)
     workdir/<variant>/cost.json          params, FLOPs, plans/s (`cost.policy_cost`)
     workdir/table.md, table.json         the table
 
@@ -40,6 +44,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from carplan_jax.studies.tables import (
+    MODE_NAMES,
     OPEN_LOOP_KEYS,
     Table,
     slug,
@@ -61,6 +66,7 @@ __all__ = [
 ]
 
 
+POST_PROCESS_CHOICES = ("off", "on", "both")
 _CMD = ("model.use_dpe=true", "model.use_sse=true")
 TABLES: dict[str, Table] = {
     # The paper's Waymax ablation (its Table III): PLUTO-style baseline, DPE, CMD.
@@ -217,6 +223,7 @@ def run_ablation(
     data: str = "synthetic-val",
     num: int | None = None,
     agents: Sequence[str] = ("idm", "log"),
+    post_process: str = "both",
     batch_size: int = 16,
     cost_seconds: float = 2.0,
     report_only: bool = False,
@@ -237,6 +244,9 @@ def run_ablation(
       steps: `train.num_steps` for every run (default: the preset's).
       data, num: the closed-loop scenes (synthetic split or WOMD glob).
       agents: sim-agent modes evaluated (`idm` reactive, `log` non-reactive).
+      post_process: `off` (the policy alone), `on` (with the hybrid rule-based
+        post-processing at its defaults, `PostProcessConfig()`) or `both`;
+        post-processed results are the agents modes `<agents>_pp`.
       batch_size: closed-loop evaluation batch.
       cost_seconds: timing window of the plans/s figure (<= 0: parameter
         counts only, no FLOPs or plans/s).
@@ -269,6 +279,15 @@ def run_ablation(
         )
     if table.reference not in names:
         names.insert(0, table.reference)
+    if post_process not in POST_PROCESS_CHOICES:
+        raise ValueError(
+            f"post_process={post_process!r}; choose from {POST_PROCESS_CHOICES}"
+        )
+    eval_modes = [
+        (mode + ("_pp" if pp else ""), mode, pp)
+        for mode in agents
+        for pp in {"off": (False,), "on": (True,), "both": (False, True)}[post_process]
+    ]
     adopt = dict(adopt or {})
     stray = [c for c in adopt if c[0] not in names or c[1] not in seeds]
     if stray:
@@ -305,8 +324,8 @@ def run_ablation(
             "eval": {},
             "open_loop": _selected_open_loop(rdir, summary),
         }
-        for mode in agents:
-            eval_file = rdir / f"eval_{mode}.json"
+        for key, mode, pp in eval_modes:
+            eval_file = rdir / f"eval_{key}.json"
             if not eval_file.exists():
                 if report_only:
                     continue
@@ -314,6 +333,8 @@ def run_ablation(
                     from waymax_lite import cli as wl_cli  # noqa: PLC0415
 
                     scenarios = list(wl_cli.iter_scenarios(data, num))
+                from carplan_jax.evaluation import postprocess  # noqa: PLC0415
+
                 params, ecfg = carplan_evaluation.load_checkpoint(rdir / "policy_best")
                 res = carplan_evaluation.evaluate_carplan(
                     params,
@@ -323,19 +344,25 @@ def run_ablation(
                     batch_size=batch_size,
                     progress=progress,
                     total=len(scenarios),
-                    description=f"{name}/seed{seed}/{mode}",
+                    description=f"{name}/seed{seed}/{key}",
+                    post_process=postprocess.PostProcessConfig() if pp else None,
                 )
                 payload = results.results_payload(
                     [results.run_record(name, mode, res)],
                     command="carplan ablate",
                     data=data,
                     num=num,
-                    meta={"variant": name, "seed": seed, "overrides": sets},
+                    meta={
+                        "variant": name,
+                        "seed": seed,
+                        "overrides": sets,
+                        "post_process": pp,
+                    },
                 )
                 _write_json(eval_file, payload)
             payload = json.loads(eval_file.read_text())
             spent["eval_s"] += float(payload["runs"][0]["seconds"])
-            record["eval"][mode] = payload
+            record["eval"][key] = payload
         return record
 
     # Seed-major: a study stopped part-way has every variant at its first seeds
@@ -370,6 +397,11 @@ def run_ablation(
         "scenes": f"{data}" + (f" (first {num})" if num else ""),
         "budget per run": f"train.num_steps={steps or 'preset'}, same data, "
         "schedule and seeds for every variant",
+        "post-processing": {
+            "off": "none",
+            "on": "every table: the hybrid rule-based selection at its defaults",
+            "both": "the `_pp` tables: the hybrid rule-based selection at its defaults",
+        }[post_process],
         "model selection": "each run's own best checkpoint by its validation "
         "(closed-loop dev AR[95:75] when the preset validates closed loop)",
         "CPU time": f"train {spent['train_s'] / 3600:.2f} h, closed-loop eval "
@@ -403,7 +435,8 @@ def write_plots(
     for mode, rows in summary["modes"].items():
         if any(row.get("delta") for row in rows.values()):
             path = workdir / f"forest_{mode}.png"
-            _plots.forest_plot(summary, mode, path, title=f"{table.title} ({mode})")
+            title = f"{table.title} ({MODE_NAMES.get(mode, mode)})"
+            _plots.forest_plot(summary, mode, path, title=title)
             written.append(path)
     cells = {
         name: {s: workdir / slug(name) / f"seed{s}" for s in seeds}
@@ -444,6 +477,12 @@ def build_parser(
     ap.add_argument("--data", default="synthetic-val")
     ap.add_argument("--num", type=int, default=None)
     ap.add_argument("--agents", choices=["idm", "log", "both"], default="both")
+    ap.add_argument(
+        "--post-process",
+        choices=POST_PROCESS_CHOICES,
+        default="both",
+        help="evaluate the policy alone, with the hybrid post-processing, or both",
+    )
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument(
@@ -488,6 +527,7 @@ def main(args: argparse.Namespace) -> int:
         data=args.data,
         num=args.num,
         agents=("idm", "log") if args.agents == "both" else (args.agents,),
+        post_process=args.post_process,
         batch_size=args.batch_size,
         report_only=args.report_only,
         progress=not args.quiet,

@@ -34,6 +34,13 @@ class Table:
 PAIRED_KEYS = (evaluation.AR_MEAN_KEY, "OR", "CR", "PR", nuplan.CLS_KEY)
 SUMMARY_KEYS = (evaluation.MAR_KEY, *PAIRED_KEYS)
 OPEN_LOOP_KEYS = ("val/ade", "val/fde")
+# The tables' agents modes (`_pp`: with the hybrid post-processing).
+MODE_NAMES = {
+    "idm": "reactive",
+    "log": "non-reactive",
+    "idm_pp": "reactive, with post-processing",
+    "log_pp": "non-reactive, with post-processing",
+}
 
 
 def slug(name: str) -> str:
@@ -181,7 +188,7 @@ def table_markdown(
     for key, value in meta.items():
         lines.append(f"- {key}: {value}")
     lines.append("")
-    mode_names = {"idm": "reactive", "log": "non-reactive"}
+    mode_names = MODE_NAMES
     verdicts: list[str] = []
     for mode, rows in summary["modes"].items():
         lines += [

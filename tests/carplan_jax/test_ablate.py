@@ -12,7 +12,7 @@ import jax
 import numpy as np
 import pytest
 
-from carplan_jax import config, evaluation
+from carplan_jax import config, evaluation, policy
 from carplan_jax.studies import ablate
 from carplan_jax.training import loop as train
 
@@ -160,6 +160,7 @@ def _study_kwargs(tmp_path: pathlib.Path) -> dict:
         steps=1,
         num=2,
         agents=("log",),
+        post_process="off",
         batch_size=2,
         cost_seconds=0.0,
         progress=False,
@@ -185,6 +186,57 @@ def test_cells_run_seed_by_seed(tmp_path, monkeypatch):
     assert calls == [(False, 0), (True, 0), (False, 1), (True, 1)]
     ablate.run_ablation("A", work, **kwargs)  # finished cells are not retrained
     assert len(calls) == 4
+
+
+def test_post_processed_evaluations_are_their_own_agents_modes(tmp_path, monkeypatch):
+    from carplan_jax import checkpointing  # noqa: PLC0415
+    from carplan_jax.evaluation import postprocess  # noqa: PLC0415
+    from waymax_lite import runner  # noqa: PLC0415
+
+    kwargs = dict(_study_kwargs(tmp_path), agents=("idm",), post_process="both")
+    seen = []
+
+    def fake_train(cfg, workdir, progress=True):
+        params = policy.init_train(jax.random.key(0), cfg)
+        saved = config.to_dict(cfg)
+        checkpointing.export_policy(params, workdir / "policy_best", saved)
+        return {"step": 1, "selected_step": 1, "wall_s": 1.0}
+
+    def fake_eval(params, cfg, scenarios, *, agents, post_process=None, **kw):
+        seen.append((agents, post_process))
+        n = len(scenarios)
+        # The post-processed policy progresses further on every scene.
+        ar = np.full(n, 0.9 if post_process is not None else 0.5)
+        episodes = {"AR[95:75]": ar, "OR": np.zeros(n), "CR": np.zeros(n)}
+        episodes.update({"PR": ar, "CLS": ar})
+        return runner.EvalResult(
+            summary={k: 100.0 * float(np.mean(v)) for k, v in episodes.items()},
+            episodes=episodes,
+            scenario_ids=[f"s{i}" for i in range(n)],
+            protocol={},
+            seconds=1.0,
+            scenario_steps=n,
+        )
+
+    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(evaluation, "evaluate_carplan", fake_eval)
+    work = tmp_path / "study"
+    for slug in ("baseline", "carplan"):
+        (work / slug).mkdir(parents=True)
+        (work / slug / "cost.json").write_text(json.dumps({"policy_params": 1}))
+    out = ablate.run_ablation("A", work, **kwargs)
+    assert [a for a, _ in seen] == ["idm"] * 4
+    assert [pp is None for _, pp in seen] == [True, False] * 2
+    assert all(pp == postprocess.PostProcessConfig() for _, pp in seen[1::2])
+    run = work / "carplan" / "seed0"
+    assert json.loads((run / "eval_idm_pp.json").read_text())["meta"]["post_process"]
+    assert sorted(out["modes"]) == ["idm", "idm_pp"]
+    assert out["modes"]["idm_pp"]["CarPLAN"]["AR[95:75]"]["mean"] == pytest.approx(90)
+    assert out["modes"]["idm"]["CarPLAN"]["AR[95:75]"]["mean"] == pytest.approx(50)
+    md = (work / "table.md").read_text()
+    assert "## reactive, with post-processing" in md
+    with pytest.raises(ValueError, match="post_process"):
+        ablate.run_ablation("A", work, **{**kwargs, "post_process": "yes"})
 
 
 def _exported_run(path: pathlib.Path, cfg, *, done: bool = True) -> pathlib.Path:
