@@ -1,10 +1,12 @@
 """Studies over many runs: the ablation (`ablate`), its tables (`tables`) and
-pictures (`plots`), and the closed-loop dev learning curves of any runs (`curves`,
-also `python -m carplan_jax.studies.curves`). Submodules load on first use."""
+pictures (`plots`), what its components do in the trained models (`diagnose`,
+numbers from `probes`; also `python -m carplan_jax.studies.diagnose`), and the
+closed-loop dev learning curves of any runs (`curves`, also
+`python -m carplan_jax.studies.curves`). Submodules load on first use."""
 
 import importlib
 
-__all__ = ["ablate", "curves", "plots", "tables"]
+__all__ = ["ablate", "adopt", "curves", "diagnose", "plots", "probes", "tables"]
 
 
 def __getattr__(name):

@@ -46,7 +46,13 @@ from waymax_lite.synthetic.scenario import (
     generate_windows,
     generate_windows_batch,
 )
-from waymax_lite.synthetic.splits import SPLITS, get_split, scenario_id
+from waymax_lite.synthetic.simulate import scenario_layout
+from waymax_lite.synthetic.splits import (
+    SPLITS,
+    get_split,
+    parse_scenario_id,
+    scenario_id,
+)
 from waymax_lite.synthetic.stream import iterate_batches
 
 __all__ = [
@@ -64,7 +70,9 @@ __all__ = [
     "generate_windows_batch",
     "get_split",
     "iterate_batches",
+    "parse_scenario_id",
     "scenario_id",
+    "scenario_layout",
     "stack_flat",
     "state_from_flat",
 ]

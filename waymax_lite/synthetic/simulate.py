@@ -24,6 +24,7 @@ __all__ = [
     "EpisodeKey",
     "SimulatedEpisode",
     "choose_layout",
+    "scenario_layout",
     "simulate",
     "simulate_many",
 ]
@@ -73,6 +74,13 @@ def choose_layout(rng, cfg: SyntheticConfig) -> str:
     names = [n for n, _ in cfg.layouts]
     w = np.array([float(wt) for _, wt in cfg.layouts])
     return names[int(rng.choice(len(names), p=w / w.sum()))]
+
+
+def scenario_layout(split: str, index: int, cfg: SyntheticConfig | None = None) -> str:
+    """The layout of scenario `index` of `split` without generating it (the
+    `ScenarioInfo.layout` that `generate_scenario` reports)."""
+    cfg = SyntheticConfig() if cfg is None else cfg
+    return choose_layout(splits.scenario_rng(split, index, 0), cfg)
 
 
 def simulate(key: EpisodeKey, cfg: SyntheticConfig, extra_steps=0):

@@ -55,3 +55,14 @@ def scenario_rng(split: str, index: int, attempt: int = 0) -> np.random.Generato
 def scenario_id(split: str, index: int) -> str:
     """A <= 16-character id, e.g. `sv-000000000123`."""
     return f"{get_split(split).code}-{int(index):013d}"
+
+
+def parse_scenario_id(sid: str) -> tuple[str, int]:
+    """`scenario_id`'s inverse: `'sv-0000000000123'` -> `('synthetic-val', 123)`."""
+    code, sep, index = str(sid).partition("-")
+    names = [s.name for s in SPLITS.values() if s.code == code]
+    if not (sep and names and index.isdigit()):
+        raise ValueError(
+            f"{sid!r} is not a synthetic scenario id (e.g. 'sv-0000000000123')"
+        )
+    return names[0], int(index)
