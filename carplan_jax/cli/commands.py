@@ -1,6 +1,7 @@
-"""The `carplan` command: train, eval, export, demo, ablate.
+"""The `carplan` command: train, finetune, eval, export, demo, ablate.
 
 carplan train --config cpu --workdir runs/cpu [--set k=v] [--steps N]
+carplan finetune --checkpoint runs/cpu --workdir runs/ft  # closed loop, resumes
 carplan eval --checkpoint runs/cpu --data synthetic-val [--num N]
              [--agents idm|log|both] [--replan-every 1] [--out runs/cpu/eval]
              [--no-breakdown]   # results.md ends with a failure breakdown
@@ -390,6 +391,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser(
         "train", help="train CarPLAN (see `carplan train -h`)", add_help=False
     )
+    sub.add_parser(
+        "finetune",
+        help="closed-loop fine-tuning (see `carplan finetune -h`)",
+        add_help=False,
+    )
     ev = sub.add_parser("eval", help="closed-loop evaluation next to baselines")
     ev.add_argument(
         "--checkpoint", required=True, help="runs/<name> or a policy export"
@@ -482,6 +488,10 @@ def main(argv: list[str] | None = None) -> int:
         from carplan_jax.cli import train as train_cli
 
         return train_cli.main(argv[1:])
+    if argv and argv[0] == "finetune":
+        from carplan_jax.cli import finetune as finetune_cli
+
+        return finetune_cli.main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         if args.command == "eval":

@@ -27,6 +27,7 @@ rolls a policy out over scenes and returns the kept samples as a `types.Batch`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -39,7 +40,7 @@ from carplan_jax import types
 from carplan_jax.config import ExperimentConfig
 from carplan_jax.features.build import future
 from carplan_jax.training import augment
-from waymax_lite import datatypes, geometry
+from waymax_lite import datatypes, evaluation, geometry
 
 __all__ = ["RelabelConfig", "relabel", "relabel_many", "visited_samples"]
 
@@ -228,6 +229,22 @@ def relabel_many(
     )
 
 
+@functools.lru_cache(maxsize=8)
+def _programs(config: ExperimentConfig, agents: str, relabel_config: RelabelConfig):
+    """The jitted rollout (the evaluation's: `carplan_actor` in
+    `waymax_lite.rollout`) and relabelling of a config, compiled once per
+    process and reused by every later round."""
+    from carplan_jax.evaluation import closed_loop  # noqa: PLC0415
+    from waymax_lite import rollout  # noqa: PLC0415
+
+    actor = closed_loop.carplan_actor(config)
+    run = rollout.make_batched_rollout(
+        actor, rollout.RolloutConfig(agents=agents), params_in_axes=(None, 0)
+    )
+    label = jax.jit(lambda s, r: relabel_many(s, r, config, relabel_config))
+    return run, label
+
+
 def visited_samples(
     params: Any,
     config: ExperimentConfig,
@@ -252,18 +269,16 @@ def visited_samples(
     Returns:
       `(batch, stats)`: the kept samples as a numpy `types.Batch` `(N, ...)`,
       and per visited state `(scenes * S,)` arrays `keep`, `offset_m`,
-      `heading_error`, `aligned_step`, `visited_step`, `scene`.
+      `heading_error`, `aligned_step`, `visited_step`, `scene`; per scene
+      `(scenes,)` the rollout's episode results `episode/<key>`
+      (`waymax_lite.evaluation.episode_results`: OR, CR, AR, ... as the
+      evaluation scores them).
     """
     from carplan_jax.evaluation import closed_loop  # noqa: PLC0415
-    from waymax_lite import rollout  # noqa: PLC0415
 
-    actor = closed_loop.carplan_actor(config)
-    run = rollout.make_batched_rollout(
-        actor, rollout.RolloutConfig(agents=agents), params_in_axes=(None, 0)
-    )
-    label = jax.jit(lambda s, r: relabel_many(s, r, config, relabel_config))
+    run, label = _programs(config, agents, relabel_config)
     base = jax.random.key(seed)
-    kept, stats = [], []
+    kept, stats, episodes = [], [], []
     for lo in range(0, len(scenarios), batch_size):
         chunk = list(scenarios[lo : lo + batch_size])
         n = len(chunk)
@@ -275,6 +290,10 @@ def visited_samples(
             jnp.arange(lo, lo + batch_size)
         )
         out = run((params, scene_inputs), states, keys)
+        m = jax.tree.map(lambda x, n=n: np.asarray(x)[:n], out.metrics)
+        episodes.append(
+            evaluation.episode_results(m.overlap, m.offroad, m.progress, m.valid)
+        )
         batch, info = jax.device_get(
             label(out.final_state, scene_inputs.reference_lines)
         )
@@ -291,4 +310,7 @@ def visited_samples(
         )
         stats.append({k: v.reshape(-1) for k, v in info.items()})
     samples = jax.tree.map(lambda *xs: np.concatenate(xs), *kept)
-    return samples, {k: np.concatenate([s[k] for s in stats]) for k in stats[0]}
+    out = {k: np.concatenate([s[k] for s in stats]) for k in stats[0]}
+    for key in episodes[0]:
+        out[f"episode/{key}"] = np.concatenate([np.asarray(e[key]) for e in episodes])
+    return samples, out
