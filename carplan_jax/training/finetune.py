@@ -134,7 +134,8 @@ def _load_pool(path: pathlib.Path, like: Any) -> Any:
 def _starting_params(checkpoint: pathlib.Path) -> tuple[dict[str, Any], Any]:
     """`(training params, config)` of a policy export or a train workdir: the
     workdir's selected training checkpoint when it has one (DispHead
-    included), else the export's policy and prediction head."""
+    included), else the export's policy and prediction head; the config is the
+    whole saved one (data, schedule and all)."""
     from carplan_jax import checkpointing, policy  # noqa: PLC0415
     from carplan_jax import config as _config  # noqa: PLC0415
     from carplan_jax.training import loop  # noqa: PLC0415
@@ -154,11 +155,14 @@ def _starting_params(checkpoint: pathlib.Path) -> tuple[dict[str, Any], Any]:
                 step = checkpointing.latest_step(manager)
             if step is not None:
                 params, saved = checkpointing.restore_params(manager, step)
-                return params, _config.from_saved(saved)
+                return params, _config.from_dict(saved)
         finally:
             manager.close()
     export = policy.export_dir(checkpoint)
-    params, cfg = policy.load(export)
+    params, _ = policy.load(export)
+    # The whole saved config (its data and schedule too, not only the planning
+    # sections `policy.load` keeps): fine-tuning continues the run's recipe.
+    cfg = _config.from_dict(json.loads((export / "config.json").read_text()))
     out = {"policy": params}
     predictor = checkpointing.load_predictor(export)
     if predictor is not None:

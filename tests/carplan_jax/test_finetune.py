@@ -134,3 +134,26 @@ def test_finetune_runs_rounds_and_a_killed_run_resumes_to_the_same_params(
         ft.finetune(
             source, killed, ft.FinetuneConfig(rounds=3, steps_per_round=2), sets
         )
+
+
+def test_an_export_starts_with_its_policy_and_its_whole_saved_recipe(
+    tmp_path, tiny_cfg
+):
+    cfg = config.override(
+        tiny_cfg, ["train.train_samples=123", "optim.learning_rate=0.01"]
+    )
+    params = policy.init_train(jax.random.key(2), cfg)
+    checkpointing.export_policy(params, tmp_path / "export", config.to_dict(cfg))
+    got, saved = ft._starting_params(tmp_path / "export")
+    assert saved.train.train_samples == 123 and saved.optim.learning_rate == 0.01
+    assert set(got) == {"policy", "predictor"}  # an export has no DispHead
+    for a, b in zip(
+        jax.tree.leaves(got["policy"]), jax.tree.leaves(params["policy"]), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
+    # The DispHead starts fresh, the policy is the export's.
+    init = ft._init_params_fn(str(tmp_path / "export"), saved)(None)
+    assert set(init) == set(params)
+    np.testing.assert_array_equal(
+        jax.tree.leaves(init["policy"])[0], jax.tree.leaves(params["policy"])[0]
+    )
