@@ -14,11 +14,14 @@ optimizer, validation and exports as `carplan train`.
 The run is one `training.loop.train` run in `workdir` (checkpoints, `log.jsonl`,
 closed-loop dev selection, `policy_best/`), stopped at each round's end
 (`stop_after`) and resumed for the next. A round's pool is written to
-`workdir/pools/round_<r>.npz` before its steps, and the batches of a step are a
-function of the step, so a killed run resumes with the same pools and batches.
+`workdir/pools/round_<r>.npz` before its steps (and deleted after them), and the
+batches of a step are a function of the step, so a killed run resumes with the
+same pools and batches.
 The fine-tuning settings are recorded in `workdir/finetune.json`; resuming with
 other settings is an error. `share=0` spends the rounds on imitation alone (the
-control: the same schedule without the closed loop; it collects no pools).
+control: the same schedule without the closed loop; it collects no pools). A DPE
+model fine-tuned from a policy export (which has no DispHead) runs without the
+displacement loss (`loss.w_disp=0`, unless `--set` says otherwise).
 """
 
 from __future__ import annotations
@@ -35,7 +38,13 @@ import numpy as np
 
 from carplan_jax.training.relabel import RelabelConfig
 
-__all__ = ["FINETUNE_DEFAULTS", "FinetuneConfig", "finetune", "mixed_batches"]
+__all__ = [
+    "FINETUNE_DEFAULTS",
+    "FinetuneConfig",
+    "finetune",
+    "mixed_batches",
+    "run_config",
+]
 
 # Train settings of a fine-tuning run unless `--set` says otherwise: a lower
 # peak learning rate with a short warmup (the policy is trained already).
@@ -239,6 +248,28 @@ def _collect(params: Any, cfg: Any, fcfg: FinetuneConfig, round_no: int):
     return pool, stats
 
 
+def run_config(
+    base: Any,
+    finetune_config: FinetuneConfig,
+    overrides: Sequence[str] = (),
+    *,
+    has_disp_head: bool = True,
+) -> Any:
+    """The config of a fine-tuning run of a source trained with `base`:
+    `FINETUNE_DEFAULTS`, then `loss.w_disp=0` for a DPE model whose source has
+    no DispHead, then `overrides`; `train.num_steps` covers every round."""
+    from carplan_jax import config as _config  # noqa: PLC0415
+
+    implied = []
+    if base.model.use_dpe and not has_disp_head:
+        # A fresh DispHead's loss would dominate the first steps (about 45 of a
+        # total of 58 on `checkpoints/carplan_cpu`) and its gradient would
+        # reshape the trained encoder: without the source's head, no L_disp.
+        implied.append("loss.w_disp=0")
+    steps = f"train.num_steps={finetune_config.num_steps}"
+    return _config.override(base, [*FINETUNE_DEFAULTS, *implied, *overrides, steps])
+
+
 def finetune(
     checkpoint: str | pathlib.Path,
     workdir: str | pathlib.Path,
@@ -257,11 +288,8 @@ def finetune(
     fcfg = finetune_config
     checkpoint = pathlib.Path(checkpoint).absolute()
     workdir = pathlib.Path(workdir).absolute()
-    _, base_cfg = _starting_params(checkpoint)
-    cfg = _config.override(
-        base_cfg,
-        [*FINETUNE_DEFAULTS, *overrides, f"train.num_steps={fcfg.num_steps}"],
-    )
+    start, base_cfg = _starting_params(checkpoint)
+    cfg = run_config(base_cfg, fcfg, overrides, has_disp_head="disp_head" in start)
     record = {
         "checkpoint": str(checkpoint),
         "finetune": _config.to_dict(fcfg),
@@ -323,5 +351,7 @@ def finetune(
             base_task, init_params=init_params, train_batches=batches
         )
         summary = loop.train(cfg, workdir, task=task, progress=progress, stop_after=end)
+        # A finished round's pool is never read again (a resume starts after it).
+        (pools / f"round_{r:03d}.npz").unlink(missing_ok=True)
     summary["rounds"] = all_stats
     return summary

@@ -100,7 +100,7 @@ def test_finetune_runs_rounds_and_a_killed_run_resumes_to_the_same_params(
     rounds = json.loads((straight / "rounds.json").read_text())
     assert sorted(rounds) == ["0", "1"] and rounds["1"]["step"] == 2
     assert rounds["0"]["idm"]["kept"] >= 1
-    assert (straight / "pools" / "round_001.npz").exists()
+    assert not list((straight / "pools").iterdir())  # finished rounds' pools go
     assert (straight / "policy" / "params").is_dir()
 
     # The same run killed when it starts round 1 (after round 0's steps), then
@@ -156,4 +156,21 @@ def test_an_export_starts_with_its_policy_and_its_whole_saved_recipe(
     assert set(init) == set(params)
     np.testing.assert_array_equal(
         jax.tree.leaves(init["policy"])[0], jax.tree.leaves(params["policy"])[0]
+    )
+
+
+def test_the_run_config_lowers_the_rate_and_drops_a_missing_dispheads_loss(tiny_cfg):
+    base = config.override(tiny_cfg, ["model.use_dpe=true"])
+    fcfg = ft.FinetuneConfig(rounds=3, steps_per_round=10)
+    cfg = ft.run_config(base, fcfg, has_disp_head=False)
+    assert cfg.loss.w_disp == 0 and cfg.train.num_steps == 30
+    assert cfg.optim.learning_rate == 0.0002 and cfg.optim.warmup_steps == 100
+    assert (
+        ft.run_config(base, fcfg, ["loss.w_disp=0.5"], has_disp_head=False).loss.w_disp
+        == 0.5
+    )
+    assert ft.run_config(base, fcfg).loss.w_disp == base.loss.w_disp
+    no_dpe = config.override(tiny_cfg, ["model.use_dpe=false"])
+    assert (
+        ft.run_config(no_dpe, fcfg, has_disp_head=False).loss.w_disp == base.loss.w_disp
     )
