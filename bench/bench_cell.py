@@ -12,9 +12,10 @@ its work and scaled:
 - training: the real loop (`bench_train.measure`: compile, then steady steps);
 - dev validation: the training's closed-loop validator on `--time-scenes` dev
   scenes (after its compile), scaled to `--dev-scenes`;
-- evaluation: `evaluation.evaluate_carplan` on `--time-scenes` dev scenes per
-  agent mode, timed on its second call (the first compiles, counted once),
-  scaled to `--val-scenes`.
+- evaluation: `evaluation.evaluate_carplan` per agent mode, its per-scene
+  cost the difference of a call over 3 x `--time-scenes` dev scenes and one
+  over `--time-scenes` (every call compiles its rollout: the compile cancels,
+  and is counted once), scaled to `--val-scenes`.
 
     python bench/bench_cell.py --config cpu [--ref REV]
 
@@ -67,22 +68,34 @@ def _store_seconds_per_sample(cfg, scenes: int, workers: int) -> dict:
 
 
 def _eval_seconds_per_scene(cfg, params, scenes: int, agents: str) -> dict:
+    """Steady-state closed-loop evaluation cost per scene, by difference.
+
+    Every `evaluate_carplan` call builds and compiles its rollout program, so
+    a second call is no warm-up: the per-scene cost is the difference of a
+    call over `3 * scenes` scenes and one over `scenes` (each compiles once),
+    divided by the `2 * scenes` extra scenes.
+    """
     import jax  # noqa: PLC0415
 
     from carplan_jax import evaluation  # noqa: PLC0415
     from waymax_lite import cli as wl_cli  # noqa: PLC0415
 
-    states = list(wl_cli.iter_scenarios("synthetic-dev", scenes))
+    states = list(wl_cli.iter_scenarios("synthetic-dev", 3 * scenes))
     policy = jax.device_get(params["policy"])
-    kw = dict(agents=agents, progress=False, total=len(states))
-    # The warm-up runs the same batch shapes as the timed call (compiles once).
-    t0 = time.perf_counter()
-    evaluation.evaluate_carplan(policy, cfg, states, **kw)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    evaluation.evaluate_carplan(policy, cfg, states, **kw)
-    per_scene = (time.perf_counter() - t0) / len(states)
-    return {f"eval_{agents}_s_per_scene": per_scene, f"eval_{agents}_first_s": first}
+
+    def call(part):
+        kw = dict(agents=agents, progress=False, total=len(part), batch_size=scenes)
+        t0 = time.perf_counter()
+        evaluation.evaluate_carplan(policy, cfg, part, **kw)
+        return time.perf_counter() - t0
+
+    first = call(states[:scenes])
+    three = call(states)
+    per_scene = max(three - first, 0.0) / (2 * scenes)
+    return {
+        f"eval_{agents}_s_per_scene": per_scene,
+        f"eval_{agents}_first_s": max(first - per_scene * scenes, 0.0),
+    }
 
 
 def measure(args) -> dict:
@@ -131,7 +144,7 @@ def main(argv=None) -> int:
     p.add_argument("--val-scenes", type=int, default=1000)
     p.add_argument("--time-scenes", type=int, default=16)
     p.add_argument("--store-scenes", type=int, default=16)
-    p.add_argument("--loop-steps", type=int, default=10)
+    p.add_argument("--loop-steps", type=int, default=30)
     p.add_argument("--ref", default="")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
