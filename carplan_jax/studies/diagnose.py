@@ -55,27 +55,20 @@ def _cell_params(run_dir: pathlib.Path) -> tuple[dict[str, Any], Any, int | None
     The training checkpoint (with the DispHead) when it is still kept, else the
     exported policy alone.
     """
-    from carplan_jax import checkpointing, policy  # noqa: PLC0415
     from carplan_jax import config as _config  # noqa: PLC0415
+    from carplan_jax import policy  # noqa: PLC0415
     from carplan_jax.training import loop  # noqa: PLC0415
 
     summary_file = run_dir / "train_summary.json"
     step = None
     if summary_file.exists():
         step = json.loads(summary_file.read_text()).get("selected_step")
-    ckpt = run_dir / "checkpoints"
-    if step is not None and ckpt.is_dir() and (run_dir / "config.json").exists():
-        cfg_dict = json.loads((run_dir / "config.json").read_text())
-        metric, mode = loop.selection_metric(cfg_dict)
-        manager = checkpointing.open_manager(
-            ckpt, best_metric=metric, best_mode=mode, read_only=True
-        )
+    if step is not None:
         try:
-            if int(step) in checkpointing.all_steps(manager):
-                params, saved = checkpointing.restore_params(manager, int(step))
-                return params, _config.from_saved(saved), int(step)
-        finally:
-            manager.close()
+            params, saved, step = loop.restore_selected(run_dir, int(step))
+            return params, _config.from_saved(saved), step
+        except loop.TrainingError:
+            pass  # no longer kept (or an adopted cell): the export
     params, cfg = policy.load(run_dir / "policy_best")
     return {"policy": params}, cfg, step
 

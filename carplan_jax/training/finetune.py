@@ -127,46 +127,20 @@ def mixed_batches(
         step += 1
 
 
-def _save_pool(path: pathlib.Path, pool: Any) -> None:
-    leaves = jax.tree.leaves(pool)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, *[np.asarray(x) for x in leaves])
-    tmp.replace(path)
-
-
-def _load_pool(path: pathlib.Path, like: Any) -> Any:
-    with np.load(path) as npz:
-        leaves = [npz[f"arr_{i}"] for i in range(len(npz.files))]
-    return jax.tree.unflatten(jax.tree.structure(like), leaves)
-
-
+@functools.lru_cache(maxsize=2)
 def _starting_params(checkpoint: pathlib.Path) -> tuple[dict[str, Any], Any]:
     """`(training params, config)` of a policy export or a train workdir: the
     workdir's selected training checkpoint when it has one (DispHead
     included), else the export's policy and prediction head; the config is the
-    whole saved one (data, schedule and all)."""
+    whole saved one (data, schedule and all). Read once per process (the run
+    and its `init_params` share it)."""
     from carplan_jax import checkpointing, policy  # noqa: PLC0415
     from carplan_jax import config as _config  # noqa: PLC0415
     from carplan_jax.training import loop  # noqa: PLC0415
 
     if (checkpoint / "checkpoints").is_dir() and (checkpoint / "config.json").exists():
-        cfg_dict = json.loads((checkpoint / "config.json").read_text())
-        metric, mode = loop.selection_metric(cfg_dict)
-        manager = checkpointing.open_manager(
-            checkpoint / "checkpoints",
-            best_metric=metric,
-            best_mode=mode,
-            read_only=True,
-        )
-        try:
-            step = checkpointing.best_step(manager, metric, mode)
-            if step is None:
-                step = checkpointing.latest_step(manager)
-            if step is not None:
-                params, saved = checkpointing.restore_params(manager, step)
-                return params, _config.from_dict(saved)
-        finally:
-            manager.close()
+        params, saved, _ = loop.restore_selected(checkpoint)
+        return params, _config.from_dict(saved)
     export = policy.export_dir(checkpoint)
     params, _ = policy.load(export)
     # The whole saved config (its data and schedule too, not only the planning
@@ -282,6 +256,7 @@ def finetune(
     docstring). Returns the last round's `train` summary plus `rounds`, the
     per-round pool statistics."""
     from carplan_jax import config as _config  # noqa: PLC0415
+    from carplan_jax import data  # noqa: PLC0415
     from carplan_jax.training import loop  # noqa: PLC0415
     from carplan_jax.training import task as _task  # noqa: PLC0415
 
@@ -328,11 +303,11 @@ def finetune(
         if fcfg.share > 0:
             path = pools / f"round_{r:03d}.npz"
             if path.exists():
-                pool = _load_pool(path, _task.example_batch(cfg))
+                pool = data.load_table(str(path), _task.example_batch(cfg)).samples
             else:
                 now = init if params is None else params
                 pool, stats = _collect(now["policy"], cfg, fcfg, r)
-                _save_pool(path, pool)
+                data.save_table(str(path), data.SampleTable(pool))
                 all_stats[str(r)] = {"step": latest or 0, **stats}
                 stats_file.write_text(json.dumps(all_stats, indent=1))
                 if progress:

@@ -56,6 +56,7 @@ __all__ = [
     "export_selected_policy",
     "logged_validation",
     "make_task",
+    "restore_selected",
     "selection_metric",
     "train",
 ]
@@ -651,29 +652,18 @@ def selection_metric(cfg_dict: dict[str, Any]) -> tuple[str, str]:
     return str(tc.get("best_metric", TrainConfig.best_metric)), "min"
 
 
-def export_selected_policy(
-    workdir: str | os.PathLike,
-    out: str | os.PathLike | None = None,
-    step: int | None = None,
-) -> tuple[pathlib.Path, int]:
-    """Exports the policy of the run's best kept checkpoint by its validation metric.
+def restore_selected(
+    workdir: str | os.PathLike, step: int | None = None
+) -> tuple[Any, dict[str, Any], int]:
+    """`(training params, saved config dict, step)` of a run's selected checkpoint.
 
-    With closed-loop validation that is the highest dev AR[95:75] (the model
-    selection of the recipe); otherwise the lowest `train.best_metric`. Falls back
-    to the latest checkpoint when none was validated. Works on a finished run and
-    on one stopped part-way (killed, or still running: the checkpoints are opened
-    read-only).
-
-    Args:
-      workdir: a `train` workdir (with `config.json` and `checkpoints/`).
-      out: export directory (default `workdir/policy_best`).
-      step: export this kept checkpoint instead of the selected one.
-
-    Returns:
-      `(export directory, exported step)`.
+    The selection is `export_selected_policy`'s: the best kept checkpoint by the
+    run's validation metric, else the latest; `step` picks a kept one instead.
+    The checkpoints are opened read-only (the run may still be going).
 
     Raises:
-      TrainingError: no checkpoint in `workdir`, or `step` is not kept there.
+      TrainingError: `workdir` is no train workdir, it has no checkpoint, or
+        `step` is not kept there.
     """
     workdir = pathlib.Path(workdir).absolute()
     if not ((workdir / "config.json").is_file() and (workdir / "checkpoints").is_dir()):
@@ -701,6 +691,35 @@ def export_selected_policy(
         params, saved_cfg = checkpointing.restore_params(manager, step)
     finally:
         manager.close()
+    return params, saved_cfg, int(step)
+
+
+def export_selected_policy(
+    workdir: str | os.PathLike,
+    out: str | os.PathLike | None = None,
+    step: int | None = None,
+) -> tuple[pathlib.Path, int]:
+    """Exports the policy of the run's best kept checkpoint by its validation metric.
+
+    With closed-loop validation that is the highest dev AR[95:75] (the model
+    selection of the recipe); otherwise the lowest `train.best_metric`. Falls back
+    to the latest checkpoint when none was validated. Works on a finished run and
+    on one stopped part-way (killed, or still running: the checkpoints are opened
+    read-only).
+
+    Args:
+      workdir: a `train` workdir (with `config.json` and `checkpoints/`).
+      out: export directory (default `workdir/policy_best`).
+      step: export this kept checkpoint instead of the selected one.
+
+    Returns:
+      `(export directory, exported step)`.
+
+    Raises:
+      TrainingError: no checkpoint in `workdir`, or `step` is not kept there.
+    """
+    workdir = pathlib.Path(workdir).absolute()
+    params, saved_cfg, step = restore_selected(workdir, step)
     path = checkpointing.export_policy(
         params, out or workdir / "policy_best", saved_cfg
     )
