@@ -1,4 +1,5 @@
-"""The `carplan` command line: `main` (train, eval, export, demo, ablate) in `commands`,
+"""The `carplan` command line: `main` (eval, export, demo, ablate, compare-runs) in
+`commands`, `carplan finetune` in `finetune`,
 `carplan train` in `train`."""
 
 from carplan_jax.cli.commands import main

@@ -1,4 +1,4 @@
-"""The `carplan` command: train, finetune, eval, export, demo, ablate.
+"""The `carplan` command: train, finetune, eval, export, demo, ablate, compare-runs.
 
 carplan train --config cpu --workdir runs/cpu [--set k=v] [--steps N]
 carplan finetune --checkpoint runs/cpu --workdir runs/ft  # closed loop, resumes
@@ -10,6 +10,8 @@ carplan export runs/cpu [--out DIR] [--step N]  # the dev-selected policy, also 
                                                 # a run stopped part-way
 carplan demo [--out runs/demo]          # the README's main job, no download
 carplan ablate --table A --workdir runs/ablate_A [--seeds 0,1,2] [--steps N]
+carplan compare-runs --run NAME=RUN [--run NAME=RUN ...] --out DIR --title T
+                     # trained runs on the same scenes, paired intervals
 """
 
 from __future__ import annotations
@@ -478,6 +480,14 @@ def build_parser() -> argparse.ArgumentParser:
     ablate.build_parser(
         sub.add_parser("ablate", help="ablation study: variants x seeds, one table")
     )
+    from carplan_jax.studies import compare_runs  # noqa: PLC0415
+
+    compare_runs.build_parser(
+        sub.add_parser(
+            "compare-runs",
+            help="trained runs on the same scenes, with paired intervals",
+        )
+    )
     return parser
 
 
@@ -502,6 +512,10 @@ def main(argv: list[str] | None = None) -> int:
             from carplan_jax.studies import ablate  # noqa: PLC0415
 
             return ablate.main(args)
+        if args.command == "compare-runs":
+            from carplan_jax.studies import compare_runs  # noqa: PLC0415
+
+            return compare_runs.main(args)
         return run_demo(args)
     except (ValueError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)

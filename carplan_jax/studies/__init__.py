@@ -1,12 +1,24 @@
 """Studies over many runs: the ablation (`ablate`), its tables (`tables`) and
-pictures (`plots`), what its components do in the trained models (`diagnose`,
+pictures (`plots`), a trained run's evaluation in the studies' agents modes
+(`cell_eval`), any trained runs side by side (`compare_runs`, `carplan
+compare-runs`), what its components do in the trained models (`diagnose`,
 numbers from `probes`; also `python -m carplan_jax.studies.diagnose`), and the
 closed-loop dev learning curves of any runs (`curves`, also
 `python -m carplan_jax.studies.curves`). Submodules load on first use."""
 
 import importlib
 
-__all__ = ["ablate", "adopt", "curves", "diagnose", "plots", "probes", "tables"]
+__all__ = [
+    "ablate",
+    "adopt",
+    "cell_eval",
+    "compare_runs",
+    "curves",
+    "diagnose",
+    "plots",
+    "probes",
+    "tables",
+]
 
 
 def __getattr__(name):

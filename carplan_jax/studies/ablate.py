@@ -44,15 +44,19 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from carplan_jax.studies.adopt import adopt_run, write_json
+from carplan_jax.studies.cell_eval import (
+    POST_PROCESS_CHOICES,
+    eval_modes,
+    evaluate_run,
+    selected_open_loop,
+)
 from carplan_jax.studies.tables import (
     MODE_NAMES,
-    OPEN_LOOP_KEYS,
     Table,
     slug,
     summarize,
     table_markdown,
 )
-from waymax_lite import results
 from waymax_lite.compare import paired_bootstrap
 
 __all__ = [
@@ -67,7 +71,6 @@ __all__ = [
 ]
 
 
-POST_PROCESS_CHOICES = ("off", "on", "both")
 _CMD = ("model.use_dpe=true", "model.use_sse=true")
 TABLES: dict[str, Table] = {
     # The paper's Waymax ablation (its Table III): PLUTO-style baseline, DPE, CMD.
@@ -159,7 +162,6 @@ def run_ablation(
       The `summarize` output plus `meta` (settings and CPU time spent).
     """
     from carplan_jax import config as _config  # noqa: PLC0415
-    from carplan_jax import evaluation as carplan_evaluation  # noqa: PLC0415
     from carplan_jax.evaluation import cost as _cost  # noqa: PLC0415
     from carplan_jax.training import loop as train  # noqa: PLC0415
 
@@ -175,15 +177,7 @@ def run_ablation(
         )
     if table.reference not in names:
         names.insert(0, table.reference)
-    if post_process not in POST_PROCESS_CHOICES:
-        raise ValueError(
-            f"post_process={post_process!r}; choose from {POST_PROCESS_CHOICES}"
-        )
-    eval_modes = [
-        (mode + ("_pp" if pp else ""), mode, pp)
-        for mode in agents
-        for pp in {"off": (False,), "on": (True,), "both": (False, True)}[post_process]
-    ]
+    eval_modes_ = eval_modes(agents, post_process)
     adopt = dict(adopt or {})
     stray = [c for c in adopt if c[0] not in names or c[1] not in seeds]
     if stray:
@@ -191,14 +185,21 @@ def run_ablation(
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     shared = list(overrides) + ([f"train.num_steps={steps}"] if steps else [])
-    scenarios: list | None = None
+    scenarios: list = []
+
+    def scenes() -> list:
+        if not scenarios:
+            from waymax_lite import cli as wl_cli  # noqa: PLC0415
+
+            scenarios.extend(wl_cli.iter_scenarios(data, num))
+        return scenarios
+
     costs: dict[str, dict[str, Any]] = {}
     spent = {"train_s": 0.0, "eval_s": 0.0, "cost_s": 0.0}
     adopted: list[str] = []
 
     def cell(name: str, seed: int) -> dict[str, Any] | None:
         """Trains (or adopts) and evaluates one variant x seed; None if absent."""
-        nonlocal scenarios
         rdir = workdir / slug(name) / f"seed{seed}"
         sets, cfg = _run_config(table, name, seed, config, shared)
         summary_file = rdir / "train_summary.json"
@@ -217,48 +218,23 @@ def run_ablation(
         if summary.get("adopted_from"):
             adopted.append(f"{name}/seed{seed} <- {summary['adopted_from']}")
         record: dict[str, Any] = {
-            "eval": {},
-            "open_loop": _selected_open_loop(rdir, summary),
+            "open_loop": selected_open_loop(rdir, summary),
+            "eval": evaluate_run(
+                rdir,
+                eval_modes_,
+                scenes,
+                name=name,
+                data=data,
+                num=num,
+                batch_size=batch_size,
+                progress=progress,
+                description=f"{name}/seed{seed}",
+                meta={"variant": name, "seed": seed, "overrides": sets},
+                report_only=report_only,
+            ),
         }
-        for key, mode, pp in eval_modes:
-            eval_file = rdir / f"eval_{key}.json"
-            if not eval_file.exists():
-                if report_only:
-                    continue
-                if scenarios is None:
-                    from waymax_lite import cli as wl_cli  # noqa: PLC0415
-
-                    scenarios = list(wl_cli.iter_scenarios(data, num))
-                from carplan_jax.evaluation import postprocess  # noqa: PLC0415
-
-                params, ecfg = carplan_evaluation.load_checkpoint(rdir / "policy_best")
-                res = carplan_evaluation.evaluate_carplan(
-                    params,
-                    ecfg,
-                    scenarios,
-                    agents=mode,
-                    batch_size=batch_size,
-                    progress=progress,
-                    total=len(scenarios),
-                    description=f"{name}/seed{seed}/{key}",
-                    post_process=postprocess.PostProcessConfig() if pp else None,
-                )
-                payload = results.results_payload(
-                    [results.run_record(name, mode, res)],
-                    command="carplan ablate",
-                    data=data,
-                    num=num,
-                    meta={
-                        "variant": name,
-                        "seed": seed,
-                        "overrides": sets,
-                        "post_process": pp,
-                    },
-                )
-                write_json(eval_file, payload)
-            payload = json.loads(eval_file.read_text())
+        for payload in record["eval"].values():
             spent["eval_s"] += float(payload["runs"][0]["seconds"])
-            record["eval"][key] = payload
         return record
 
     # Seed-major: a study stopped part-way has every variant at its first seeds
@@ -342,20 +318,6 @@ def write_plots(
     if _plots.study_curves_plot(cells, path, title=table.title):
         written.append(path)
     return written
-
-
-def _selected_open_loop(
-    rdir: pathlib.Path, summary: Mapping[str, Any]
-) -> dict[str, float]:
-    """Open-loop validation metrics of the selected checkpoint (logged at its step)."""
-    from carplan_jax.training import loop as train  # noqa: PLC0415
-
-    entry = train.logged_validation(rdir, summary.get("selected_step"))
-    found = {k: entry[k] for k in OPEN_LOOP_KEYS if k in entry}
-    if not found:  # no validation at the selected step: the run's last one
-        val = summary.get("val") or {}
-        found = {k: val[k] for k in OPEN_LOOP_KEYS if k in val}
-    return found
 
 
 def build_parser(

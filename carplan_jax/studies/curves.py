@@ -17,7 +17,7 @@ import pathlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-__all__ = ["dev_curve", "curves_markdown", "plot_curves", "main"]
+__all__ = ["best_step", "dev_curve", "curves_markdown", "plot_curves", "main"]
 
 DEV_KEYS = ("dev/AR[95:75]", "dev/OR", "dev/CR")
 SELECT_KEY = "dev/select"
@@ -54,7 +54,7 @@ def dev_curve(path: str | pathlib.Path) -> list[dict[str, Any]]:
     return [rows[s] for s in sorted(rows)]
 
 
-def _best(curve: Sequence[Mapping[str, Any]]) -> int | None:
+def best_step(curve: Sequence[Mapping[str, Any]]) -> int | None:
     """The step training's selection picks (highest dev/select, else AR)."""
     scored = [
         (r[SELECT_KEY] if r[SELECT_KEY] is not None else r[DEV_KEYS[0]], -r["step"])
@@ -70,7 +70,7 @@ def _fmt(x: float | None, digits: int = 2) -> str:
 def curves_markdown(curves: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
     """One table: a row per validated step, AR / OR / CR / ADE per run."""
     steps = sorted({r["step"] for c in curves.values() for r in c})
-    best = {name: _best(c) for name, c in curves.items()}
+    best = {name: best_step(c) for name, c in curves.items()}
     head = ["step"] + [f"{n}: AR[95:75] / OR / CR / ADE" for n in curves]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for step in steps:

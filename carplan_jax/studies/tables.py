@@ -181,10 +181,14 @@ def _verdict(name: str, reference: str, delta: Mapping[str, Any], mode: str) -> 
 
 
 def table_markdown(
-    summary: Mapping[str, Any], table: Table, meta: Mapping[str, Any]
+    summary: Mapping[str, Any],
+    table: Table,
+    meta: Mapping[str, Any],
+    *,
+    kind: str = "Ablation",
 ) -> str:
     """The study as markdown: one table per agents mode, then the verdicts."""
-    lines = [f"# Ablation: {table.title}", ""]
+    lines = [f"# {kind}: {table.title}", ""]
     for key, value in meta.items():
         lines.append(f"- {key}: {value}")
     lines.append("")

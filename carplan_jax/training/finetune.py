@@ -254,7 +254,8 @@ def finetune(
 ) -> dict[str, Any]:
     """Fine-tunes the policy of `checkpoint` closed loop (resumable; see the module
     docstring). Returns the last round's `train` summary plus `rounds`, the
-    per-round pool statistics."""
+    per-round pool statistics (also written to `workdir/train_summary.json`,
+    as `carplan ablate` writes its cells')."""
     from carplan_jax import config as _config  # noqa: PLC0415
     from carplan_jax import data  # noqa: PLC0415
     from carplan_jax.training import loop  # noqa: PLC0415
@@ -329,4 +330,7 @@ def finetune(
         # A finished round's pool is never read again (a resume starts after it).
         (pools / f"round_{r:03d}.npz").unlink(missing_ok=True)
     summary["rounds"] = all_stats
+    from carplan_jax.studies.adopt import write_json  # noqa: PLC0415
+
+    write_json(workdir / "train_summary.json", summary)
     return summary

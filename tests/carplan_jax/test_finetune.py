@@ -97,6 +97,8 @@ def test_finetune_runs_rounds_and_a_killed_run_resumes_to_the_same_params(
     straight = tmp_path / "straight"
     summary = ft.finetune(source, straight, _settings(), sets, progress=False)
     assert summary["step"] == 4
+    written = json.loads((straight / "train_summary.json").read_text())
+    assert written["step"] == 4 and written["rounds"] == summary["rounds"]
     rounds = json.loads((straight / "rounds.json").read_text())
     assert sorted(rounds) == ["0", "1"] and rounds["1"]["step"] == 2
     assert rounds["0"]["idm"]["kept"] >= 1
