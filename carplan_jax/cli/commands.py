@@ -80,47 +80,6 @@ def _modes(agents: str) -> list[str]:
 _label = results.run_label
 
 
-def render_episode_gif(
-    params, config, state, path: pathlib.Path, agents="idm", replan_every=1, title=""
-) -> pathlib.Path:
-    """Rolls out one scenario with CarPLAN and writes a GIF with its plans.
-
-    Each frame draws the plan being tracked at that step and the experts the
-    router chose for the selected query in every MoE layer.
-    """
-    from carplan_jax import evaluation
-    from waymax_lite import rollout, viz
-
-    actor = evaluation.carplan_actor(config, replan_every)
-    cfg = rollout.RolloutConfig(agents=agents, record_actor_state=True)
-    inputs = evaluation.scenario_inputs(state, config)
-    out = jax.jit(lambda s, p: rollout.rollout(s, actor, cfg, p))(
-        state, (params, inputs)
-    )
-    out = jax.tree.map(np.asarray, out)
-    plans = out.actor_states.plan.xy  # (S, H, 2)
-    experts = out.actor_states.extra["experts"]  # (S, L, E)
-    m = out.metrics
-
-    def text(t: int) -> str:
-        i = t - datatypes.CURRENT_INDEX
-        if i < 0 or i >= len(plans):
-            return title
-        layers = " ".join(
-            f"L{j + 1}:{','.join(map(str, np.flatnonzero(experts[i, j])))}"
-            for j in range(experts.shape[1])
-        )
-        flags = ("COLLISION " if m.overlap[i] else "") + (
-            "OFFROAD " if m.offroad[i] else ""
-        )
-        return f"{title} {flags}progress {m.progress[i]:.2f}\nexperts {layers}"
-
-    frames = viz.render_rollout(
-        out.final_state, t_start=datatypes.CURRENT_INDEX, plans=plans, texts=text
-    )
-    return viz.save_gif(frames, path)
-
-
 def _pick_gif_scenes(
     episodes: dict, num_bad: int, num_good: int
 ) -> list[tuple[int, str]]:
@@ -300,7 +259,7 @@ def run_eval(args: argparse.Namespace) -> int:
         for i, why in picks:
             sid = carplan_result.scenario_ids[i]
             path = out_dir / f"{why}_{sid}.gif"
-            render_episode_gif(
+            evaluation.render_episode_gif(
                 params,
                 config,
                 states[i],

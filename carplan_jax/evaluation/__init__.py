@@ -5,7 +5,7 @@ Modules: `closed_loop` (the CarPLAN actor, `evaluate_carplan`,
 head), `dev` (closed-loop validation on synthetic-dev, checkpoint selection),
 `failures` (why failed episodes failed), `baselines` (the IDM route planner),
 `postprocess` (hybrid rule-based candidate selection), `cost` (params, FLOPs,
-plans/s).
+plans/s), `episode_gif` (one episode as a GIF with its plans).
 """
 
 from carplan_jax.evaluation import baselines, cost, postprocess
@@ -30,6 +30,7 @@ from carplan_jax.evaluation.dev import (
     dev_scenarios,
     make_closed_loop_validator,
 )
+from carplan_jax.evaluation.episode_gif import render_episode_gif
 from carplan_jax.evaluation.failures import (
     PLAN_CHECK_STEPS,
     failure_breakdown,
@@ -57,6 +58,7 @@ __all__ = [
     "make_closed_loop_validator",
     "postprocess",
     "reference_lines_only",
+    "render_episode_gif",
     "scenario_inputs",
     "select_candidate",
     "split_params",

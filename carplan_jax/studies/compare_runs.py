@@ -4,6 +4,7 @@
         --run imitation=RUN --run "imitation + 3,000 steps=RUN" \\
         --run fine-tuned=RUN [--reference imitation] [--agents both]
         [--post-process both] [--data synthetic-val] [--num N] [--plots]
+        [--gifs K]
 
 Each RUN is a run directory with the policy it selected on dev
 (`policy_best/`): a `carplan train` or `carplan finetune` workdir, or an
@@ -18,7 +19,9 @@ agents mode (`forest_<key>.png`) and the runs' closed-loop dev curves
 (`dev_curves.png`, `dev_curves.md`), and per run `<slug>/`: its results files
 and records (`log.jsonl`, `config.json`, `train_summary.json`,
 `finetune.json`, `rounds.json` where the run has them), unless the run lives
-beside `--out` already (a committed study's cell in the same results folder).
+beside `--out` already (a committed study's cell in the same results folder);
+with `--gifs K`, `gifs/`: per run, K scenes the reference fails and the run
+drives, rendered for both.
 """
 
 from __future__ import annotations
@@ -40,7 +43,14 @@ from carplan_jax.studies.cell_eval import (
 )
 from carplan_jax.studies.tables import Table, slug, summarize, table_markdown
 
-__all__ = ["RECORD_FILES", "build_parser", "compare_runs", "main", "parse_runs"]
+__all__ = [
+    "RECORD_FILES",
+    "build_parser",
+    "compare_runs",
+    "fixed_scenes",
+    "main",
+    "parse_runs",
+]
 
 # What a run's folder under `--out` keeps next to its results files.
 RECORD_FILES = (
@@ -86,6 +96,7 @@ def compare_runs(
     progress: bool = True,
     report_only: bool = False,
     plots: bool = False,
+    gifs: int = 0,
 ) -> dict[str, Any]:
     """Evaluates (where not yet done) and tabulates `runs` against `reference`.
 
@@ -101,6 +112,9 @@ def compare_runs(
       progress: progress bars.
       report_only: tabulate the results files that exist, evaluate nothing.
       plots: also write the forest plots and the dev curves.
+      gifs: per run, up to this many scenes the reference fails (collision or
+        off-road, reactive) and the run drives without either, largest AR gain
+        first, rendered as GIFs of both runs (`out/gifs/`).
 
     Returns:
       The `tables.summarize` output plus `meta`.
@@ -184,7 +198,65 @@ def compare_runs(
     write_json(out / "table.json", summary)
     if plots:
         _plots(summary, table, dirs, out)
+    if gifs > 0:
+        summary["gifs"] = _gifs(records, reference, dirs, out / "gifs", gifs, scenes)
+        write_json(out / "table.json", summary)
     return summary
+
+
+def fixed_scenes(
+    reference: Mapping[str, Any], other: Mapping[str, Any], limit: int
+) -> list[int]:
+    """Scene indices the `reference` results fail (CR or OR) and `other`'s drive
+    without either, the largest AR[95:75] gain first (at most `limit`)."""
+    import numpy as np  # noqa: PLC0415
+
+    ref, new = reference["runs"][0]["per_scenario"], other["runs"][0]["per_scenario"]
+    if list(ref["scenario_id"]) != list(new["scenario_id"]):
+        raise ValueError("the two results cover other scenes")
+    failed = (np.asarray(ref["CR"]) > 0) | (np.asarray(ref["OR"]) > 0)
+    clean = (np.asarray(new["CR"]) == 0) & (np.asarray(new["OR"]) == 0)
+    gain = np.asarray(new["AR[95:75]"], float) - np.asarray(ref["AR[95:75]"], float)
+    picked = np.flatnonzero(failed & clean)
+    picked = picked[np.argsort(-gain[picked], kind="stable")]
+    return [int(i) for i in picked[:limit]]
+
+
+def _gifs(
+    records: Mapping[str, Mapping[int, Mapping[str, Any]]],
+    reference: str,
+    dirs: Mapping[str, pathlib.Path],
+    out: pathlib.Path,
+    limit: int,
+    scenes,
+) -> list[dict[str, Any]]:
+    from carplan_jax import evaluation  # noqa: PLC0415
+
+    mode = "idm" if "idm" in records[reference][0]["eval"] else None
+    if mode is None:
+        return []
+    out.mkdir(parents=True, exist_ok=True)
+    ref_eval = records[reference][0]["eval"][mode]
+    loaded = {}
+    written = []
+    for name, rec in records.items():
+        if name == reference or mode not in rec[0]["eval"]:
+            continue
+        ids = ref_eval["runs"][0]["per_scenario"]["scenario_id"]
+        for i in fixed_scenes(ref_eval, rec[0]["eval"][mode], limit):
+            sid = str(ids[i])
+            entry = {"scenario_id": sid, "run": name, "files": {}}
+            for who in (reference, name):
+                if who not in loaded:
+                    loaded[who] = evaluation.load_checkpoint(dirs[who] / "policy_best")
+                params, cfg = loaded[who]
+                path = out / f"{slug(sid)}_{slug(who)}.gif"
+                evaluation.render_episode_gif(
+                    params, cfg, scenes()[i], path, agents=mode, title=f"{who} {sid}"
+                )
+                entry["files"][who] = str(path.relative_to(out.parent))
+            written.append(entry)
+    return written
 
 
 def _plots(
@@ -248,6 +320,12 @@ def build_parser(
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--plots", action="store_true")
+    ap.add_argument(
+        "--gifs",
+        type=int,
+        default=0,
+        help="per run, GIFs of this many scenes the reference fails and it drives",
+    )
     ap.add_argument("--quiet", action="store_true")
     return ap
 
@@ -270,6 +348,7 @@ def main(args: argparse.Namespace | Sequence[str] | None = None) -> int:
             progress=not args.quiet,
             report_only=args.report_only,
             plots=args.plots,
+            gifs=args.gifs,
         )
     except ValueError as e:
         print(f"carplan compare-runs: {e}", file=sys.stderr)

@@ -190,3 +190,55 @@ def test_eval_modes_name_the_post_processed_files():
         ("log_pp", "log", True),
     ]
     assert cell_eval.eval_modes(("log",), "on") == [("log_pp", "log", True)]
+
+
+def _per_scene(ar, off, col):
+    n = len(ar)
+    ids = [f"s{i}" for i in range(n)]
+    per = {"scenario_id": ids, "AR[95:75]": ar, "OR": off, "CR": col}
+    return {"runs": [{"per_scenario": per}]}
+
+
+def test_fixed_scenes_are_the_reference_failures_the_run_drives():
+    ref = _per_scene([0.2, 0.9, 0.0, 0.5, 0.1], [1, 0, 0, 1, 0], [0, 0, 1, 0, 1])
+    new = _per_scene([0.8, 1.0, 0.9, 0.6, 0.9], [0, 0, 0, 1, 0], [0, 0, 0, 0, 1])
+    # Scene 1 never failed, 3 and 4 still fail; 2 gains most.
+    assert compare_runs.fixed_scenes(ref, new, 5) == [2, 0]
+    assert compare_runs.fixed_scenes(ref, new, 1) == [2]
+    assert compare_runs.fixed_scenes(ref, ref, 5) == []
+    other = _per_scene([0.1] * 4, [0] * 4, [0] * 4)
+    with pytest.raises(ValueError, match="other scenes"):
+        compare_runs.fixed_scenes(ref, other, 5)
+
+
+def test_gifs_show_both_runs_on_the_scenes_the_run_fixes(
+    tmp_path, fake_eval, monkeypatch
+):
+    rendered = []
+
+    def render(params, cfg, state, path, agents="idm", **kw):
+        rendered.append((params, agents, path.name))
+        path.write_bytes(b"GIF89a")
+        return path
+
+    monkeypatch.setattr(evaluation, "render_episode_gif", render)
+    runs = {"ref": _run(tmp_path / "ref"), "better": _run(tmp_path / "better")}
+    out = tmp_path / "o"
+    summary = compare_runs.compare_runs(
+        runs,
+        out,
+        title="T",
+        agents=("idm",),
+        post_process="off",
+        progress=False,
+        gifs=2,
+    )
+    # The reference goes off-road on the last scene only; "better" drives it.
+    assert rendered == [
+        ("ref", "idm", "s3_ref.gif"),
+        ("better", "idm", "s3_better.gif"),
+    ]
+    (entry,) = summary["gifs"]
+    assert entry["scenario_id"] == "s3" and entry["run"] == "better"
+    assert (out / entry["files"]["better"]).read_bytes() == b"GIF89a"
+    assert json.loads((out / "table.json").read_text())["gifs"] == summary["gifs"]
