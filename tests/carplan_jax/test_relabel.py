@@ -134,3 +134,47 @@ def test_visited_samples_roll_the_policy_out_and_keep_valid_states(tiny_cfg):
     # Step 12 is two steps into the rollout: the AV is near its log there.
     first = stats["visited_step"] == 12
     assert np.all(stats["offset_m"][first] < 3.0)
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_training_on_an_off_road_visited_state_steers_the_plan_back_on(tiny_cfg, side):
+    """A policy that drove 6 m beside its log (0.75 m past the road edge at
+    |y| = 5.25) is trained on the relabelled target with the training loss:
+    the plan it executes from there turns back toward its lane (y = 0 is
+    -6 * side in the visited AV frame), on the side the target says."""
+    import optax  # noqa: PLC0415
+
+    from carplan_jax.training import losses  # noqa: PLC0415
+
+    cfg = rl.RelabelConfig(max_offset_m=8.0)
+    out, info = rl.relabel(_rolled_out(shift_y=6.0 * side), 30, T, cfg)
+    assert bool(info["keep"])
+    lines = reference_lines.build_reference_lines(out, tiny_cfg.features)
+    item = features.build_batch_item(out, lines, tiny_cfg.features)
+    batch = jax.tree.map(lambda x: np.asarray(x)[None], item)
+    target_y = float(batch.targets.av_future[0, 40, 1])
+    assert target_y == pytest.approx(-6.0 * side, abs=1e-3)  # back on the lane
+    params = policy.init_train(jax.random.key(0), tiny_cfg)
+    key, opt = jax.random.key(1), optax.adam(3e-3)
+
+    def loss(p):
+        return losses.compute_loss(p, batch, key, tiny_cfg, deterministic=True)[0]
+
+    @jax.jit
+    def step(p, s):
+        value, grad = jax.value_and_grad(loss)(p)
+        updates, s = opt.update(grad, s, p)
+        return optax.apply_updates(p, updates), s, value
+
+    def plan_y(p):  # the executed plan's lateral position at 4 s
+        o, _ = policy.apply_net(p["policy"], batch.features, tiny_cfg)
+        return float(policy.select(o)[0, 40, 1])
+
+    y0, state, first = plan_y(params), opt.init(params), None
+    for _ in range(30):
+        params, state, value = step(params, state)
+        first = value if first is None else first
+    y = plan_y(params)
+    assert abs(y0) < 0.1 and float(value) < float(first)
+    assert y * side < -0.5  # turned toward the lane, not away from it
+    assert abs(y - target_y) < abs(y0 - target_y)
