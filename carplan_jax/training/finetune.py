@@ -43,6 +43,7 @@ __all__ = [
     "FinetuneConfig",
     "finetune",
     "mixed_batches",
+    "round_scenes",
     "run_config",
 ]
 
@@ -190,17 +191,30 @@ def _latest_params(workdir: pathlib.Path) -> tuple[int | None, Any]:
         manager.close()
 
 
+def round_scenes(fcfg: FinetuneConfig, round_no: int) -> tuple[int, list[Any]]:
+    """`(first index, states)` of round `round_no`'s `synthetic-train` scenes:
+    indices `first .. first + scenes_per_round - 1`, less the scenes the
+    generator rejects (`GenerationError`, skipped as the sample store skips
+    them), so that rounds never share a scene."""
+    from waymax_lite import synthetic  # noqa: PLC0415
+
+    first = fcfg.first_scene + round_no * fcfg.scenes_per_round
+    scenes = []
+    for index in range(first, first + fcfg.scenes_per_round):
+        try:
+            scenes.append(synthetic.generate_scenario("synthetic-train", index)[0])
+        except synthetic.GenerationError:
+            continue
+    return first, scenes
+
+
 def _collect(params: Any, cfg: Any, fcfg: FinetuneConfig, round_no: int):
     """The round's relabelled pool (`types.Batch`) and its statistics."""
     from carplan_jax.training import relabel  # noqa: PLC0415
-    from waymax_lite import synthetic  # noqa: PLC0415
 
-    n = fcfg.scenes_per_round
-    first = fcfg.first_scene + round_no * n
-    scenes = [
-        synthetic.generate_scenario("synthetic-train", first + i)[0] for i in range(n)
-    ]
-    parts, stats = [], {}
+    first, scenes = round_scenes(fcfg, round_no)
+    n = len(scenes)
+    parts, stats = [], {"scenes": n}
     for agents, part in (("idm", scenes[: n // 2]), ("log", scenes[n // 2 :])):
         batch, st = relabel.visited_samples(
             params,

@@ -49,6 +49,22 @@ def test_finetune_config_is_checked():
         ft.FinetuneConfig(rounds=0)
 
 
+def test_round_scenes_skip_what_the_generator_rejects(monkeypatch):
+    from waymax_lite import synthetic  # noqa: PLC0415
+
+    def fake(split, index):
+        assert split == "synthetic-train"
+        if index == 12:
+            raise synthetic.GenerationError(f"scenario {index}: sdc left the map")
+        return (f"scene{index}", None)
+
+    monkeypatch.setattr(synthetic, "generate_scenario", fake)
+    fcfg = ft.FinetuneConfig(scenes_per_round=4, first_scene=10)
+    assert ft.round_scenes(fcfg, 0) == (10, ["scene10", "scene11", "scene13"])
+    # The next round starts where this one's range ends: no scene twice.
+    assert ft.round_scenes(fcfg, 1) == (14, [f"scene{i}" for i in range(14, 18)])
+
+
 def test_the_rollout_fine_tuning_trains_on_is_the_evaluations(tiny_cfg):
     params = policy.init(jax.random.key(1), tiny_cfg)
     scenes = [
