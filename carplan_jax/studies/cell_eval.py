@@ -4,8 +4,11 @@ Every study (the ablation, the fine-tuning comparison) evaluates the policy a
 run selected (`<run>/policy_best`) the same way: one results file per agents
 mode, `<run>/eval_<key>.json` (`waymax_lite.results` schema, per-scenario
 values), `key` being the agents mode (`idm` reactive, `log` non-reactive) with
-`_pp` when the hybrid rule-based post-processing runs at its defaults. A file
-that exists is never recomputed, so a killed study resumes.
+`_pp` when the hybrid rule-based post-processing runs at its defaults (the
+policy is loaded without its prediction head, so the post-processing forecasts
+the other agents at constant velocity; `carplan eval --post-process` uses the
+head's forecasts where the export has one). A file that exists is never
+recomputed, so a killed study resumes.
 """
 
 from __future__ import annotations

@@ -187,8 +187,10 @@ def compare_runs(
         "scenes": f"{data}" + (f" (first {num})" if num else ""),
         "post-processing": {
             "off": "none",
-            "on": "every table: the hybrid rule-based selection at its defaults",
-            "both": "the `_pp` tables: the hybrid rule-based selection at its defaults",
+            "on": "every table: the hybrid rule-based selection at its defaults, "
+            "other agents forecast at constant velocity",
+            "both": "the `_pp` tables: the hybrid rule-based selection at its "
+            "defaults, other agents forecast at constant velocity",
         }[post_process],
         "model selection": "each run's own dev-selected policy (policy_best)",
         "machine": f"jax {jax.__version__}, {jax.devices()[0].platform}",
