@@ -1,6 +1,6 @@
 """The shipped checkpoints plan as they did when they were trained.
 
-Golden plans (the selected trajectory and every mode's logit) of both shipped
+Golden plans (the selected trajectory and every mode's logit) of the shipped
 checkpoints on two hand-built scenes are stored in `golden/shipped_plans.npz`,
 and the closed-loop drive of `carplan_cpu` on two synthetic-val scenes
 (reactive agents: the SDC's trajectory and its per-step metrics) in
@@ -31,7 +31,7 @@ from waymax_lite import rollout, synthetic  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 GOLDEN = pathlib.Path(__file__).parent / "golden" / "shipped_plans.npz"
 GOLDEN_ROLLOUTS = pathlib.Path(__file__).parent / "golden" / "shipped_rollouts.npz"
-CHECKPOINTS = ("carplan_cpu", "baseline_cpu")
+CHECKPOINTS = ("carplan_cpu", "baseline_cpu", "finetuned_cpu")
 SCENES = {"straight": {}, "rotated": {"yaw": 0.7, "offset": (30.0, -12.0)}}
 
 
