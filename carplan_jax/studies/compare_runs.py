@@ -21,13 +21,14 @@ and records (`log.jsonl`, `config.json`, `train_summary.json`,
 `finetune.json`, `rounds.json` where the run has them), unless the run lives
 beside `--out` already (a committed study's cell in the same results folder);
 with `--gifs K`, `gifs/`: per run, K scenes the reference fails and the run
-drives, rendered for both.
+drives, rendered for both (a GIF that exists is not rendered again).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import shutil
 import sys
@@ -183,7 +184,7 @@ def compare_runs(
     import jax  # noqa: PLC0415
 
     summary["meta"] = {
-        "runs": "; ".join(f"{name}: {dirs[name]}" for name in records),
+        "runs": "; ".join(f"{name}: {os.path.relpath(dirs[name])}" for name in records),
         "scenes": f"{data}" + (f" (first {num})" if num else ""),
         "post-processing": {
             "off": "none",
@@ -249,14 +250,16 @@ def _gifs(
             sid = str(ids[i])
             entry = {"scenario_id": sid, "run": name, "files": {}}
             for who in (reference, name):
+                path = out / f"{slug(sid)}_{slug(who)}.gif"
+                entry["files"][who] = str(path.relative_to(out.parent))
+                if path.exists():  # rendered before (a resumed comparison)
+                    continue
                 if who not in loaded:
                     loaded[who] = evaluation.load_checkpoint(dirs[who] / "policy_best")
                 params, cfg = loaded[who]
-                path = out / f"{slug(sid)}_{slug(who)}.gif"
                 evaluation.render_episode_gif(
                     params, cfg, scenes()[i], path, agents=mode, title=f"{who} {sid}"
                 )
-                entry["files"][who] = str(path.relative_to(out.parent))
             written.append(entry)
     return written
 
@@ -286,9 +289,22 @@ def _plots(
             continue
         if curve:
             found[name] = curve
+    # The reference's own steps (e.g. the training a fine-tuning started from)
+    # are not the others' steps: it is drawn as the level it was selected at.
+    ref_curve = found.pop(table.reference, None)
+    levels, note = {}, ""
+    if ref_curve:
+        best = curves.best_step(ref_curve)
+        row = next(r for r in ref_curve if r["step"] == best)
+        value = row[curves.DEV_KEYS[0]]
+        levels[f"{table.reference} (its selected step {best})"] = value
+        note = (
+            f"\n{table.reference}: dev AR[95:75] {value:.2f} at its selected step "
+            f"{best} (its own training's steps; the dashed line in dev_curves.png).\n"
+        )
     if found:
-        (out / "dev_curves.md").write_text(curves.curves_markdown(found))
-        curves.plot_curves(found, out / "dev_curves.png")
+        (out / "dev_curves.md").write_text(curves.curves_markdown(found) + note)
+        curves.plot_curves(found, out / "dev_curves.png", levels=levels)
 
 
 def parse_runs(items: Sequence[str]) -> dict[str, str]:

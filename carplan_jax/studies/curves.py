@@ -87,9 +87,13 @@ def curves_markdown(curves: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
 
 
 def plot_curves(
-    curves: Mapping[str, Sequence[Mapping[str, Any]]], path: str | pathlib.Path
+    curves: Mapping[str, Sequence[Mapping[str, Any]]],
+    path: str | pathlib.Path,
+    levels: Mapping[str, float] | None = None,
 ) -> None:
-    """Dev AR[95:75] against the step, one line per run (PNG)."""
+    """Dev AR[95:75] against the step, one line per run (PNG); `levels` are
+    dashed horizontal lines (`label -> dev AR[95:75]`, e.g. the run a
+    fine-tuning started from)."""
     import matplotlib  # noqa: PLC0415
 
     matplotlib.use("Agg")
@@ -99,6 +103,8 @@ def plot_curves(
     for name, curve in curves.items():
         steps = [r["step"] for r in curve]
         ax.plot(steps, [r[DEV_KEYS[0]] for r in curve], marker="o", label=name)
+    for label, value in (levels or {}).items():
+        ax.axhline(value, color="grey", ls="--", lw=1, label=label)
     ax.set_xlabel("training step")
     ax.set_ylabel("dev AR[95:75] (closed loop)")
     ax.grid(alpha=0.3)

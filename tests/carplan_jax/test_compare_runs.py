@@ -71,8 +71,9 @@ def test_runs_are_compared_with_the_reference_and_evaluated_once(tmp_path, fake_
         {"event": "val", "step": 200, "dev/AR[95:75]": 95.0, "val/ade": 2.5},
         {"event": "val", "step": 300, "dev/AR[95:75]": 93.0, "val/ade": 2.0},
     ]
+    ref_log = [{"event": "val", "step": 5000, "dev/AR[95:75]": 93.0}]
     runs = {
-        "ref": _run(tmp_path / "runs" / "ref"),
+        "ref": _run(tmp_path / "runs" / "ref", ref_log),
         "better": _run(tmp_path / "runs" / "better", log),
         "same": _run(tmp_path / "runs" / "same"),
     }
@@ -98,7 +99,11 @@ def test_runs_are_compared_with_the_reference_and_evaluated_once(tmp_path, fake_
     assert "| better | 1 | 85.00 | +20.00 [+20.00, +20.00]" in md
     for name in ("forest_idm.png", "forest_idm_pp.png", "dev_curves.png"):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
-    assert "**95.00" in (out / "dev_curves.md").read_text()
+    curves_md = (out / "dev_curves.md").read_text()
+    assert "**95.00" in curves_md
+    # The reference's own training steps are a level, not a curve beside them.
+    assert "ref: AR" not in curves_md and "5000 |" not in curves_md
+    assert "ref: dev AR[95:75] 93.00 at its selected step 5000" in curves_md
     # Each run's results and records are kept beside the table.
     assert (out / "better" / "eval_idm_pp.json").exists()
     assert (out / "better" / "log.jsonl").exists()
@@ -242,3 +247,6 @@ def test_gifs_show_both_runs_on_the_scenes_the_run_fixes(
     assert entry["scenario_id"] == "s3" and entry["run"] == "better"
     assert (out / entry["files"]["better"]).read_bytes() == b"GIF89a"
     assert json.loads((out / "table.json").read_text())["gifs"] == summary["gifs"]
+    kw = dict(title="T", agents=("idm",), post_process="off", progress=False)
+    again = compare_runs.compare_runs(runs, out, gifs=2, **kw)
+    assert len(rendered) == 2 and again["gifs"] == summary["gifs"]  # kept
