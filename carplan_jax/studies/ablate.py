@@ -48,6 +48,8 @@ from carplan_jax.studies.cell_eval import (
     POST_PROCESS_CHOICES,
     eval_modes,
     evaluate_run,
+    lazy_scenarios,
+    post_process_note,
     selected_open_loop,
 )
 from carplan_jax.studies.tables import (
@@ -185,14 +187,7 @@ def run_ablation(
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     shared = list(overrides) + ([f"train.num_steps={steps}"] if steps else [])
-    scenarios: list = []
-
-    def scenes() -> list:
-        if not scenarios:
-            from waymax_lite import cli as wl_cli  # noqa: PLC0415
-
-            scenarios.extend(wl_cli.iter_scenarios(data, num))
-        return scenarios
+    scenes = lazy_scenarios(data, num)
 
     costs: dict[str, dict[str, Any]] = {}
     spent = {"train_s": 0.0, "eval_s": 0.0, "cost_s": 0.0}
@@ -269,11 +264,7 @@ def run_ablation(
         "scenes": f"{data}" + (f" (first {num})" if num else ""),
         "budget per run": f"train.num_steps={steps or 'preset'}, same data, "
         "schedule and seeds for every variant",
-        "post-processing": {
-            "off": "none",
-            "on": "every table: the hybrid rule-based selection at its defaults",
-            "both": "the `_pp` tables: the hybrid rule-based selection at its defaults",
-        }[post_process],
+        "post-processing": post_process_note(post_process),
         "model selection": "each run's own best checkpoint by its validation "
         "(closed-loop dev AR[95:75] when the preset validates closed loop)",
         "CPU time": f"train {spent['train_s'] / 3600:.2f} h, closed-loop eval "

@@ -25,6 +25,8 @@ __all__ = [
     "POST_PROCESS_CHOICES",
     "eval_modes",
     "evaluate_run",
+    "lazy_scenarios",
+    "post_process_note",
     "selected_open_loop",
 ]
 
@@ -39,6 +41,34 @@ def eval_modes(agents: Sequence[str], post_process: str) -> list[tuple[str, str,
         )
     pps = {"off": (False,), "on": (True,), "both": (False, True)}[post_process]
     return [(mode + ("_pp" if pp else ""), mode, pp) for mode in agents for pp in pps]
+
+
+def post_process_note(post_process: str) -> str:
+    """How a study's tables were post-processed (a line of their header)."""
+    rules = (
+        "the hybrid rule-based selection at its defaults, other agents forecast "
+        "at constant velocity"
+    )
+    return {
+        "off": "none",
+        "on": f"every table: {rules}",
+        "both": f"the `_pp` tables: {rules}",
+    }[post_process]
+
+
+def lazy_scenarios(data: str, num: int | None) -> Callable[[], list]:
+    """`scenarios()` for `evaluate_run`: the scenes of `data` (first `num`),
+    loaded on the first call and kept for every run of the study."""
+    scenes: list = []
+
+    def scenarios() -> list:
+        if not scenes:
+            from waymax_lite import cli as wl_cli  # noqa: PLC0415
+
+            scenes.extend(wl_cli.iter_scenarios(data, num))
+        return scenes
+
+    return scenarios
 
 
 def evaluate_run(

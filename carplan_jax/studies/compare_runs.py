@@ -40,6 +40,8 @@ from carplan_jax.studies.cell_eval import (
     POST_PROCESS_CHOICES,
     eval_modes,
     evaluate_run,
+    lazy_scenarios,
+    post_process_note,
     selected_open_loop,
 )
 from carplan_jax.studies.tables import Table, slug, summarize, table_markdown
@@ -145,14 +147,7 @@ def compare_runs(
         )
     out = pathlib.Path(out).absolute()
     out.mkdir(parents=True, exist_ok=True)
-    scenarios: list = []
-
-    def scenes() -> list:
-        if not scenarios:
-            from waymax_lite import cli as wl_cli  # noqa: PLC0415
-
-            scenarios.extend(wl_cli.iter_scenarios(data, num))
-        return scenarios
+    scenes = lazy_scenarios(data, num)
 
     records: dict[str, dict[int, dict[str, Any]]] = {}
     for name, run_dir in dirs.items():
@@ -186,24 +181,17 @@ def compare_runs(
     summary["meta"] = {
         "runs": "; ".join(f"{name}: {os.path.relpath(dirs[name])}" for name in records),
         "scenes": f"{data}" + (f" (first {num})" if num else ""),
-        "post-processing": {
-            "off": "none",
-            "on": "every table: the hybrid rule-based selection at its defaults, "
-            "other agents forecast at constant velocity",
-            "both": "the `_pp` tables: the hybrid rule-based selection at its "
-            "defaults, other agents forecast at constant velocity",
-        }[post_process],
+        "post-processing": post_process_note(post_process),
         "model selection": "each run's own dev-selected policy (policy_best)",
         "machine": f"jax {jax.__version__}, {jax.devices()[0].platform}",
     }
     md = table_markdown(summary, table, summary["meta"], kind="Comparison")
     (out / "table.md").write_text(md)
+    if gifs > 0:
+        summary["gifs"] = _gifs(records, reference, dirs, out / "gifs", gifs, scenes)
     write_json(out / "table.json", summary)
     if plots:
         _plots(summary, table, dirs, out)
-    if gifs > 0:
-        summary["gifs"] = _gifs(records, reference, dirs, out / "gifs", gifs, scenes)
-        write_json(out / "table.json", summary)
     return summary
 
 
