@@ -15,6 +15,23 @@ def wrap_angle(angle: jax.Array) -> jax.Array:
     return (angle + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
+def wrap_angle_bounded(angle: jax.Array) -> jax.Array:
+    """`wrap_angle` bit for bit for `|angle| < 3 pi` (e.g. a difference of two
+    wrapped angles), without the floating-point remainder.
+
+    XLA:CPU runs `%` on floats as a scalar `fmod` call per element. Within
+    `(-2 b, 2 b)`, `b = 2 pi`, the remainder is one exact subtraction or
+    addition of `b` (Sterbenz) and the sign fix adds `b` once, rounded as
+    `jnp.remainder` does. The multiples of `b` enter through selects, which
+    XLA cannot fold into the constants (a folded `x + pi - 2 pi` rounds
+    differently).
+    """
+    turn = 2 * jnp.pi
+    a = angle + jnp.pi
+    r = a - jnp.where(a >= turn, turn, 0.0) + jnp.where(a <= -turn, turn, 0.0)
+    return (r + jnp.where(r < 0, turn, 0.0)) - jnp.pi
+
+
 def unwrap_angle(angle: jax.Array) -> jax.Array:
     """A heading track `(..., S)` continuous along its last axis (no 2 pi jumps)."""
     steps = wrap_angle(jnp.diff(angle, axis=-1))

@@ -120,6 +120,40 @@ def _projection_index(xy: jax.Array, valid: jax.Array, window: int) -> jax.Array
     return jnp.where(near.any(), local, jnp.argmin(d2))
 
 
+def _stable_sort_nearly_sorted(
+    key: jax.Array, *payload: jax.Array
+) -> tuple[jax.Array, ...]:
+    """`key (n,)` sorted stably (as `jnp.argsort`), `payload (n,)` arrays with it.
+
+    Odd-even transposition passes until no pair is out of order: exact for any
+    input, and nearly free for the keys it is used on, the arc lengths of a line
+    whose valid points form a prefix. XLA's cumulative sum is not monotone to the
+    last unit (a zero-length segment can step back by an ulp), so those keys are
+    sorted but for a few adjacent pairs, where a full sort costs 15x more.
+    NaN keys are not moved.
+    """
+    n = key.shape[0]
+
+    def unsorted(arrays):
+        return jnp.any(arrays[0][1:] < arrays[0][:-1])
+
+    def swap_pairs(arrays, start):
+        m = (n - start) // 2 * 2
+        pair = arrays[0][start : start + m].reshape(-1, 2)
+        swap = pair[:, 0] > pair[:, 1]  # strictly: equal keys keep their order
+        out = []
+        for a in arrays:
+            p = a[start : start + m].reshape(-1, 2)
+            lo = jnp.where(swap, p[:, 1], p[:, 0])
+            hi = jnp.where(swap, p[:, 0], p[:, 1])
+            out.append(a.at[start : start + m].set(jnp.stack([lo, hi], -1).reshape(-1)))
+        return tuple(out)
+
+    return jax.lax.while_loop(
+        unsorted, lambda arrays: swap_pairs(swap_pairs(arrays, 0), 1), (key, *payload)
+    )
+
+
 def _resample_line(
     xy: jax.Array, valid: jax.Array, num: int, spacing: float, window: int = 40
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
@@ -152,11 +186,10 @@ def _resample_line(
     s_max = jnp.max(jnp.where(valid, arc, -1.0))
     # Strictly increasing sample positions for interp: invalid points far away.
     key = jnp.where(valid, arc, s_max + 1e6 + jnp.arange(n, dtype=arc.dtype))
-    order = jnp.argsort(key)
-    key, pts = key[order], xy[order]
+    key, pts_x, pts_y = _stable_sort_nearly_sorted(key, xy[:, 0], xy[:, 1])
     s = s0 + spacing * jnp.arange(num + 1, dtype=jnp.float32)
-    px = jnp.interp(s, key, pts[:, 0])
-    py = jnp.interp(s, key, pts[:, 1])
+    px = jnp.interp(s, key, pts_x)
+    py = jnp.interp(s, key, pts_y)
     p = jnp.stack([px, py], -1)
     out_valid = (s[:num] <= s_max + 1e-3) & valid.any()
     vec = p[1:] - p[:-1]
@@ -232,7 +265,8 @@ def _pieces_on_route(
 
     def on_line(p):
         pts = stored_xy[p]
-        dh = jnp.abs(geometry.wrap_angle(center[:, None, 2] - head[p][None]))
+        # Both headings come from arctan2, so their difference is within 2 pi.
+        dh = jnp.abs(geometry.wrap_angle_bounded(center[:, None, 2] - head[p][None]))
         aligned = route[p][None] & (dh <= np.pi / 4)  # (M, Q0)
         fast = distances.sq_dist_fast(center[:, None, :2], pts[None]).reshape(-1)
         unsure = aligned.reshape(-1) & (jnp.abs(fast - r2) <= distances.SURE * r2)

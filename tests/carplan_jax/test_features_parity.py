@@ -133,6 +133,23 @@ _EXPECTED = {
 }
 
 
+# CPUs with AVX-512: XLA:CPU's code rounds differently in one synthetic scene
+# (its reference lines, built on the host, are equal; the features and targets
+# computed from them in XLA are not).
+_EXPECTED_AVX512 = {
+    "cpu/synthetic_lane_graph/0/features": "55fea8e5358eb918906a",
+    "cpu/synthetic_lane_graph/0/targets": "5c9b8a3cd12b64228913",
+}
+
+
+def _has_avx512() -> bool:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return any(line.startswith("flags") and " avx512f" in line for line in f)
+    except OSError:
+        return False
+
+
 def _digest(tree) -> str:
     h = hashlib.sha256()
     for leaf in jax.tree.leaves(tree):
@@ -195,7 +212,8 @@ def test_outputs_equal_the_reference_implementation(
     if os.environ.get("CARPLAN_PRINT_DIGESTS"):
         for k, v in sorted(got.items()):
             print(f'    "{k}": "{v}",')
-    want = {k: v for k, v in _EXPECTED.items() if k.startswith(f"{config_name}/")}
+    expected = {**_EXPECTED, **(_EXPECTED_AVX512 if _has_avx512() else {})}
+    want = {k: v for k, v in expected.items() if k.startswith(f"{config_name}/")}
     assert sorted(got) == sorted(want)
     wrong = sorted(k for k in got if got[k] != want[k])
     assert not wrong, f"outputs differ from the reference implementation: {wrong}"
@@ -248,6 +266,38 @@ def test_near_any_equals_the_plain_reduction_on_its_threshold(fast_rounding):
         )
         np.testing.assert_array_equal(np.asarray(near), exact <= radius2)
         assert (exact == radius2).any()
+
+
+@pytest.mark.parametrize("layout", ["prefix", "scattered", "all_invalid"])
+def test_resampling_sort_equals_a_stable_argsort(layout):
+    """The arc-length keys of `_resample_line`, with ties (zero-length segments),
+    the ulp steps back of XLA's cumulative sum and invalid points anywhere."""
+    rng = np.random.default_rng(3)
+    n = 400
+    seg = (rng.uniform(0, 2, (32, n)) ** 3).astype(np.float32)
+    seg[seg < 0.3] = 0.0  # many zero-length segments
+    valid = np.ones((32, n), bool)
+    if layout == "prefix":
+        valid &= np.arange(n) < rng.integers(1, n, (32, 1))
+    elif layout == "scattered":
+        valid &= rng.uniform(size=(32, n)) < 0.8
+    else:
+        valid[:] = False
+
+    arc = np.cumsum(np.where(valid, seg, 0.0), -1, dtype=np.float32)
+    # XLA's cumulative sum can step back by an ulp across a zero-length segment.
+    back = (seg == 0) & (rng.uniform(size=seg.shape) < 0.5)
+    arc = np.where(back, np.nextafter(arc, np.float32(-np.inf)), arc)
+    s_max = np.max(np.where(valid, arc, -1.0), -1, keepdims=True)
+    key = np.where(valid, arc, s_max + 1e6 + np.arange(n, dtype=np.float32))
+    key = jnp.asarray(key.astype(np.float32))
+    if layout == "prefix":  # the case the fast path is for
+        assert int((jnp.diff(key, axis=-1) < 0).sum()) > 100
+    payload = jnp.asarray(rng.normal(size=(32, n)).astype(np.float32))
+    order = jnp.argsort(key, -1)
+    got = jax.jit(jax.vmap(F._stable_sort_nearly_sorted))(key, payload)
+    np.testing.assert_array_equal(got[0], jnp.take_along_axis(key, order, -1))
+    np.testing.assert_array_equal(got[1], jnp.take_along_axis(payload, order, -1))
 
 
 def test_refine_recomputes_every_flagged_entry_in_chunks():

@@ -13,6 +13,50 @@ def test_wrap_angle_range():
     np.testing.assert_allclose(np.cos(w), np.cos(a), atol=1e-5)
 
 
+def _angles_near_the_wrap_points(n_random: int = 200_000) -> np.ndarray:
+    """Random float32 angles in (-3 pi, 3 pi) and the 50 floats on either side of
+    every point where a wrap or its sign fix changes branch."""
+    rng = np.random.default_rng(0)
+    out = [rng.uniform(-3 * np.pi, 3 * np.pi, n_random).astype(np.float32)]
+    pi, turn = np.float32(np.pi), np.float32(2 * np.pi)
+    for c in (
+        -3 * pi,
+        -turn - pi,
+        -turn,
+        -pi,
+        0,
+        pi,
+        turn - pi,
+        turn,
+        turn + pi,
+        3 * pi,
+    ):
+        for direction in (np.inf, -np.inf):
+            v = np.float32(c)
+            for _ in range(50):
+                out.append(np.array([v], np.float32))
+                v = np.nextafter(v, np.float32(direction))
+    x = np.concatenate(out + [np.array([0.0, -0.0], np.float32)])
+    return x[np.abs(x) < 3 * np.pi]
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_wrap_angle_bounded_equals_wrap_angle_bit_for_bit(jit):
+    x = _angles_near_the_wrap_points()
+    plain, bounded = geometry.wrap_angle, geometry.wrap_angle_bounded
+    if jit:  # XLA folds constant additions: the selects must keep it from it
+        plain, bounded = jax.jit(plain), jax.jit(bounded)
+    want = np.asarray(plain(jnp.asarray(x)))
+    got = np.asarray(bounded(jnp.asarray(x)))
+    np.testing.assert_array_equal(got.view(np.int32), want.view(np.int32))
+    # Fused into a comparison, as the features use it.
+    near = lambda f: jax.jit(lambda a: jnp.abs(f(a)) <= np.pi / 4)  # noqa: E731
+    np.testing.assert_array_equal(
+        np.asarray(near(geometry.wrap_angle_bounded)(x)),
+        np.asarray(near(geometry.wrap_angle)(x)),
+    )
+
+
 def test_box_corners_order():
     corners = geometry.box_corners(jnp.array([1.0, 2.0, 4.0, 2.0, 0.0]))
     np.testing.assert_allclose(corners, [[3, 1], [3, 3], [-1, 3], [-1, 1]])
