@@ -29,6 +29,19 @@ from waymax_lite import datatypes
 SYNTHETIC_PREFIX = "synthetic"
 
 
+def synthetic_split(data: str, num: int | None) -> tuple[str, int]:
+    """`(split name, number of scenes)` that `iter_scenarios(data, num)` yields
+    for a synthetic `data` (`synthetic` alone is `synthetic-val`)."""
+    from waymax_lite import synthetic
+
+    split = "synthetic-val" if data == SYNTHETIC_PREFIX else data
+    size = synthetic.get_split(split).size
+    count = size if num is None else num if size is None else min(num, size)
+    if count is None:
+        raise ValueError(f"split {split!r} is unbounded: pass --num")
+    return split, count
+
+
 def iter_scenarios(
     data: str,
     num: int | None,
@@ -50,12 +63,8 @@ def iter_scenarios(
     if data.startswith(SYNTHETIC_PREFIX):
         from waymax_lite import synthetic
 
-        split = "synthetic-val" if data == SYNTHETIC_PREFIX else data
+        split, count = synthetic_split(data, num)
         cfg = synthetic.SyntheticConfig()
-        size = synthetic.get_split(split).size
-        count = size if num is None else num if size is None else min(num, size)
-        if count is None:
-            raise ValueError(f"split {split!r} is unbounded: pass --num")
         for k in range(count):
             if keep is None or keep(k):
                 state = synthetic.generate_scenario(split, k, cfg)[0]

@@ -239,7 +239,9 @@ def evaluate_policy(
     start = time.perf_counter()
     computed = 0
     devices = len(jax.local_devices())
-    for batch, indices in _indexed_batches(own(), batch_size, devices):
+
+    def prepare(batch, indices):
+        """The host inputs of one batch's rollout."""
         size = len(batch.timestep)
         # Only a lone batch shorter than `batch_size` needs its own placement.
         sharding = full_sharding if size == batch_size else batch_sharding(size)
@@ -260,7 +262,11 @@ def evaluate_policy(
             batch, keys = jax.device_put((batch, keys), sharding)
             if scenario_params_fn is not None:
                 call_params = (params, jax.device_put(call_params[1], sharding))
-        out = fn(call_params, batch, keys)
+        return batch, indices, (call_params, batch, keys)
+
+    def collect(batch, indices, out) -> int:
+        """Waits for one batch's rollout and scores its episodes."""
+        num_real = len(indices)
         m = jax.tree.map(lambda x, n=num_real: np.asarray(x)[:n], out.metrics)
         ep = evaluation.episode_results(m.overlap, m.offroad, m.progress, m.valid)
         ep = {k: np.asarray(v) for k, v in ep.items()}
@@ -275,8 +281,29 @@ def evaluate_policy(
         if log is not None:
             log.append(new)
         rows.extend(new)
-        computed += num_real
         bar.update(num_real)
+        return num_real
+
+    # One rollout in flight: the next batch's scenarios are generated or
+    # decoded, and their inputs built, while the previous batch runs (its
+    # scoring waits until then, so that it does not queue behind the next).
+    batches = _indexed_batches(own(), batch_size, devices)
+    in_flight = None
+    while True:
+        try:
+            item = next(batches, None)
+            prepared = None if item is None else prepare(*item)
+        except BaseException:
+            if in_flight is not None:  # a read error or an interrupt loses nothing
+                collect(*in_flight)
+            raise
+        if in_flight is not None:
+            computed += collect(*in_flight)
+            in_flight = None
+        if prepared is None:
+            break
+        batch, indices, args = prepared
+        in_flight = (batch, indices, fn(*args))
     bar.close()
     seconds = time.perf_counter() - start
     if log is not None:

@@ -34,28 +34,42 @@ SHIPPED_CHECKPOINT = ROOT / "checkpoints" / "carplan_cpu"
 
 
 class Scenes:
-    """The evaluation scenes: a synthetic split held in memory, WOMD re-streamed.
+    """The evaluation scenes: a synthetic split generated once, WOMD re-streamed.
 
     Called with `keep` it is a `runner.evaluate_policy` source of `(index,
-    state)` pairs (WOMD records `keep` rejects are never decoded); `pick`
-    fetches a few scenes by index (failure breakdown, GIFs).
+    state)` pairs (scenes `keep` rejects are never generated or decoded); `pick`
+    fetches a few scenes by index (failure breakdown, GIFs). Synthetic scenes
+    are generated when the first evaluation reaches them, so that generating
+    them overlaps its rollouts, and kept for the next ones.
     """
 
     def __init__(self, data: str, num: int | None):
         from waymax_lite import cli as wl_cli
 
         self.data, self.num = data, num
-        self.cached = None
+        self.cached: dict[int, datatypes.SimulatorState] | None = None
+        self.total = None
         if data.startswith(wl_cli.SYNTHETIC_PREFIX):
-            self.cached = list(wl_cli.iter_scenarios(data, num))
-        self.total = None if self.cached is None else len(self.cached)
+            self.split, self.total = wl_cli.synthetic_split(data, num)
+            self.cached = {}
 
     def __call__(self, keep):
         from waymax_lite import cli as wl_cli
 
         if self.cached is not None:
-            return ((i, s) for i, s in enumerate(self.cached) if keep(i))
+            return self._synthetic(keep)
         return wl_cli.iter_scenarios(self.data, self.num, indexed=True, keep=keep)
+
+    def _synthetic(self, keep):
+        from waymax_lite import synthetic
+
+        config = synthetic.SyntheticConfig()
+        for i in range(self.total):
+            if keep(i):
+                if i not in self.cached:
+                    state = synthetic.generate_scenario(self.split, i, config)[0]
+                    self.cached[i] = state
+                yield i, self.cached[i]
 
     def pick(self, indices) -> dict[int, datatypes.SimulatorState]:
         wanted = {int(i) for i in indices}
@@ -136,7 +150,7 @@ def run_eval(args: argparse.Namespace) -> int:
     loaded, config = evaluation.load_checkpoint(args.checkpoint, predictor=True)
     params, predictor = evaluation.split_params(loaded)
     scenes = Scenes(args.data, args.num)
-    if scenes.cached is not None and not scenes.cached:
+    if scenes.total == 0:
         print(f"error: no scenarios in {args.data}", file=sys.stderr)
         return 1
     out_dir = pathlib.Path(args.out or pathlib.Path(args.checkpoint) / "eval")

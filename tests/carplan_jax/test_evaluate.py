@@ -179,3 +179,29 @@ def test_actor_without_moe_layers(syn_scenes):
     )(state, (params, inputs))
     assert out.actor_state.extra["experts"].shape == (0, cfg.model.num_experts)
     assert bool(out.is_controlled[state.object_metadata.sdc_index])
+
+
+def test_synthetic_eval_scenes_are_generated_once_when_first_reached(monkeypatch):
+    made = []
+    real = synthetic.generate_scenario
+
+    def counting(split, k, config=None):
+        made.append((split, k))
+        return real(split, k, config)
+
+    monkeypatch.setattr(synthetic, "generate_scenario", counting)
+    scenes = cli.Scenes("synthetic-val", 4)
+    assert scenes.total == 4 and made == []  # nothing before the first run
+    odd = list(scenes(lambda i: i % 2 == 1))
+    assert [i for i, _ in odd] == [1, 3] and made == [
+        ("synthetic-val", 1),
+        ("synthetic-val", 3),
+    ]
+    every = list(scenes(lambda i: True))
+    assert [i for i, _ in every] == [0, 1, 2, 3] and len(made) == 4
+    assert every[1][1] is odd[0][1]  # kept, not generated again
+    picked = scenes.pick([2])
+    assert list(picked) == [2] and len(made) == 4
+    np.testing.assert_array_equal(
+        picked[2].log_trajectory.x, real("synthetic-val", 2)[0].log_trajectory.x
+    )

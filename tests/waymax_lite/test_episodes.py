@@ -128,6 +128,27 @@ def test_an_interrupted_evaluation_resumes_without_recomputing(
         )
 
 
+def test_the_next_batch_is_read_while_the_previous_one_rolls_out(
+    tmp_path, scenes, actor, whole
+):
+    path = tmp_path / "run.jsonl"
+    logged_when_read = []
+
+    def source():
+        for s in scenes:
+            logged = path.read_text().splitlines()[1:] if path.exists() else []
+            logged_when_read.append(len(logged))
+            yield s
+
+    got = runner.evaluate_policy(
+        source(), actor, batch_size=2, progress=False, episodes_path=path
+    )
+    # Scenes 2-3 (the second batch) are read before the first batch is scored
+    # and logged; scene 4 after it (one batch in flight).
+    assert logged_when_read == [0, 0, 0, 0, 2]
+    _same(got, whole)
+
+
 def test_process_shares_merge_into_the_single_process_result(
     tmp_path, scenes, actor, whole
 ):
