@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from waymax_lite import geometry
 from waymax_lite.datatypes import SimulatorState, Trajectory, TrajectoryUpdate
 
 MaskFn = Callable[[SimulatorState], jax.Array]
@@ -92,8 +93,6 @@ def overlapping_at_start(state: SimulatorState) -> jax.Array:
     (centre (-1, -1)), so two objects that are both invalid at t = 0 overlap each
     other and both replay the log.
     """
-    from waymax_lite import geometry
-
     log0 = state.log_trajectory.at(0)
     boxes = jnp.stack([log0.x, log0.y, log0.length, log0.width, log0.yaw], -1)[
         ..., 0, :
@@ -424,7 +423,7 @@ def find_leads(
     hit = hit & cand_ok[:, None, :]  # (A, P, K)
     probe_hit = jnp.any(hit, axis=-1)  # (A, P)
     has_lead = jnp.any(probe_hit, axis=-1)
-    first = jnp.argmax(probe_hit, axis=-1)  # (A,)
+    first = geometry.first_argmax(probe_hit)  # (A,)
     lead_dist = offsets[first]
     if config.waymax_rounding:
         # Waymax places the probe point first, then measures back to it.
@@ -481,7 +480,7 @@ def _idm_single(
     # Project onto the agent's own logged trajectory (nearest valid point).
     d2 = (log.x - qx[:, None]) ** 2 + (log.y - qy[:, None]) ** 2  # (A, T)
     d2 = jnp.where(log.valid, d2, jnp.inf)
-    near = jnp.argmin(d2, axis=-1)[:, None]  # (A, 1)
+    near = geometry.first_argmin(d2)[:, None]  # (A, 1)
     px = jnp.take_along_axis(log.x, near, -1)[:, 0]
     py = jnp.take_along_axis(log.y, near, -1)[:, 0]
     pyaw = jnp.take_along_axis(log.yaw, near, -1)[:, 0]

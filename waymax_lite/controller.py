@@ -101,7 +101,7 @@ def track(
         jnp.linalg.norm(seg_dir, axis=-1, keepdims=True), 1e-6
     )
     d_plan = jnp.sum((plan.xy - xy0) ** 2, axis=-1)
-    near = jnp.argmin(d_plan)
+    near = geometry.first_argmin(d_plan)
     s_vehicle = cum[near] + jnp.dot(xy0 - plan.xy[near], seg_dir[near])
     s = cum[idx] - s_vehicle
     accel = 2.0 * (s - speed * tau) / tau**2
@@ -115,7 +115,9 @@ def track(
     remaining = jnp.arange(horizon) >= offset
     far = remaining & (dist >= lookahead)
     target = jnp.where(
-        far.any(), jnp.argmax(far), jnp.argmax(jnp.where(remaining, dist, -1.0))
+        far.any(),
+        geometry.first_argmax(far),
+        geometry.first_argmax(jnp.where(remaining, dist, -1.0)),
     )
     tgt, tgt_dist = local[target], dist[target]
     sin_alpha = tgt[1] / jnp.maximum(tgt_dist, 1e-6)

@@ -32,6 +32,30 @@ def wrap_angle_bounded(angle: jax.Array) -> jax.Array:
     return (r + jnp.where(r < 0, turn, 0.0)) - jnp.pi
 
 
+def first_argmin(x: jax.Array, axis: int = -1) -> jax.Array:
+    """`jnp.argmin(x, axis)` (the first minimum; a NaN counts as the minimum).
+
+    XLA:CPU runs an argmin as a scalar loop over (value, index) pairs; here it is
+    two reductions that vectorise, the minimum and the smallest index holding it
+    (4x faster on the (queries, road-edge points) distances of the metrics).
+    """
+    return _first_index_of(x, jnp.min(x, axis=axis, keepdims=True), axis)
+
+
+def first_argmax(x: jax.Array, axis: int = -1) -> jax.Array:
+    """`jnp.argmax(x, axis)` (the first maximum; NaN first; 0 for all-False)."""
+    return _first_index_of(x, jnp.max(x, axis=axis, keepdims=True), axis)
+
+
+def _first_index_of(x: jax.Array, best: jax.Array, axis: int) -> jax.Array:
+    axis = axis % x.ndim
+    hit = x == best
+    if jnp.issubdtype(x.dtype, jnp.inexact):
+        hit |= jnp.isnan(x) & jnp.isnan(best)
+    index = jax.lax.broadcasted_iota(jnp.int32, x.shape, axis)
+    return jnp.min(jnp.where(hit, index, x.shape[axis]), axis=axis)
+
+
 def unwrap_angle(angle: jax.Array) -> jax.Array:
     """A heading track `(..., S)` continuous along its last axis (no 2 pi jumps)."""
     steps = wrap_angle(jnp.diff(angle, axis=-1))

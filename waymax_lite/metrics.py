@@ -168,7 +168,7 @@ def nearest_road_edge(
     dy = xy[:, 1:2] - roadgraph.y[None, :]
     dz = Z_STRETCH * (z[:, None] - roadgraph.z[None, :])
     d2 = jnp.where(cand[None, :], dx * dx + dy * dy + dz * dz, jnp.inf)  # (Q, R)
-    i = jnp.argmin(d2, axis=-1)  # (Q,)
+    i = geometry.first_argmin(d2)  # (Q,)
     ip = jnp.maximum(i - 1, 0)
     p_xy = roadgraph.xy[i]  # (Q, 2)
     rel = xy - p_xy

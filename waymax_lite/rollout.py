@@ -336,7 +336,7 @@ def _nearest_edge(q, qz, qvalid, edges, indexes, grid, fallback):
     dy = fq[:, 1:2] - edges["xy"][None, :, 1]
     dz = metrics.Z_STRETCH * (fz[:, None] - edges["z"][None, :])
     d2 = jnp.where(edges["valid"][None], dx * dx + dy * dy + dz * dz, jnp.inf)
-    brute = jnp.argmin(d2, -1).astype(jnp.int32)
+    brute = geometry.first_argmin(d2)
     n_todo = jnp.sum(todo)
     slot = jnp.where(jnp.arange(fallback) < n_todo, pick, nq)
     idx = idx.at[slot].set(brute, mode="drop")
