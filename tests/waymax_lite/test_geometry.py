@@ -222,3 +222,33 @@ def test_first_overlap_time_matches_testing_every_sample(num_steps):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     hits = np.isfinite(np.asarray(want))
     assert 0.05 * n < hits.sum() < 0.95 * n  # both outcomes are exercised
+
+
+def _argmin_cases() -> list[np.ndarray]:
+    rng = np.random.default_rng(0)
+    x = rng.integers(0, 5, (50, 37)).astype(np.float32)  # many ties
+    for value in (np.nan, np.inf, -np.inf):
+        x[rng.uniform(size=x.shape) < 0.05] = value
+    x[3], x[4], x[5] = np.nan, np.inf, -0.0
+    x[5, 3] = 0.0  # -0.0 and 0.0 tie
+    return [
+        x,
+        rng.integers(-3, 3, (20, 9)).astype(np.int32),
+        rng.uniform(size=(30, 11)) < 0.2,
+        np.zeros((4, 6), bool),  # no True anywhere: index 0
+    ]
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_first_argmin_and_argmax_equal_jnp(jit):
+    for x in _argmin_cases():
+        for axis in range(x.ndim):
+            for ours, theirs in (
+                (geometry.first_argmin, jnp.argmin),
+                (geometry.first_argmax, jnp.argmax),
+            ):
+                fn = jax.jit(ours, static_argnums=1) if jit else ours
+                got = np.asarray(fn(jnp.asarray(x), axis))
+                want = np.asarray(theirs(jnp.asarray(x), axis))
+                assert got.dtype == want.dtype
+                np.testing.assert_array_equal(got, want, err_msg=f"{x.dtype} {axis}")
