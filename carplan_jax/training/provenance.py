@@ -18,7 +18,7 @@ from typing import Any
 
 from carplan_jax import paths
 
-__all__ = ["code_version", "collect", "cpu_model"]
+__all__ = ["code_version", "collect", "cpu_features", "cpu_model"]
 
 _PACKAGES = ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "numpy")
 _ROOT = paths.ROOT
@@ -61,6 +61,23 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+# Instruction sets that change how XLA:CPU vectorises (and so rounds) a program;
+# one "AMD EPYC" model name covers hosts with and without AVX-512.
+_ISA_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_fp16", "amx_bf16")
+
+
+def cpu_features() -> list[str]:
+    """Which of `_ISA_FLAGS` the CPU has (`/proc/cpuinfo`; empty where unknown)."""
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                flags = set(line.split(":", 1)[1].split())
+                return [f for f in _ISA_FLAGS if f in flags]
+    except OSError:
+        pass
+    return []
+
+
 def collect() -> dict[str, Any]:
     """The provenance record of this process (JSON-serialisable)."""
     import jax  # noqa: PLC0415
@@ -77,6 +94,7 @@ def collect() -> dict[str, Any]:
         "versions": {"python": sys.version.split()[0], **versions},
         "platform": platform.platform(),
         "cpu": cpu_model(),
+        "cpu_features": cpu_features(),
         "backend": jax.default_backend(),
         "device_kind": devices[0].device_kind if devices else None,
         "device_count": jax.device_count(),

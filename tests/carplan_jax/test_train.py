@@ -429,6 +429,10 @@ def test_resume_continues_exactly(tmp_path):
     assert record["versions"]["jax"] == jax.__version__
     assert record["backend"] == "cpu" and record["device_count"] == jax.device_count()
     assert record["cpu"] and record["platform"]
+    cpuinfo = pathlib.Path("/proc/cpuinfo")
+    flags = cpuinfo.read_text() if cpuinfo.exists() else ""
+    assert ("avx512f" in record["cpu_features"]) == (" avx512f" in flags)
+    assert ("avx2" in record["cpu_features"]) == (" avx2" in flags)
     if record["commit"] is not None:  # a git checkout (CI clones one)
         assert len(record["commit"]) == 40 and isinstance(record["dirty"], bool)
     a, b = _train_losses(full), _train_losses(part)
