@@ -299,13 +299,13 @@ def lane_match(
     d2 = geometry.squared_distance2(xy[:, None, :], roadgraph.xy[None])
     d2 = jnp.where(cand[None], d2, jnp.inf)
     if heading is None:
-        i = geometry.first_argmin(d2)
+        i = jnp.argmin(d2, -1)
     else:
         d = jnp.sqrt(d2)
         near = d <= jnp.min(d, -1, keepdims=True) + tolerance
         unit = jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)  # (Q, 2)
         align = jnp.einsum("qk,rk->qr", unit, roadgraph.dir_xy)
-        i = geometry.first_argmax(jnp.where(near, align, -jnp.inf))
+        i = jnp.argmax(jnp.where(near, align, -jnp.inf), -1)
     dist = jnp.sqrt(jnp.take_along_axis(d2, i[:, None], -1)[:, 0])
     found = jnp.isfinite(dist)
     direction = jnp.where(found[:, None], roadgraph.dir_xy[i], 0.0)
@@ -352,7 +352,7 @@ def path_position(
     foot = a[None] + t[..., None] * seg[None]
     d2 = geometry.squared_distance2(xy[:, None, :], foot)
     d2 = jnp.where(seg_ok[None], d2, jnp.inf)
-    j = geometry.first_argmin(d2)
+    j = jnp.argmin(d2, -1)
     s = cum[j] + jnp.take_along_axis(t, j[:, None], -1)[:, 0] * seg_len[j]
     return jnp.where(jnp.any(seg_ok), s, 0.0)
 
