@@ -20,6 +20,7 @@ load average before and after).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
@@ -112,8 +113,8 @@ def main(argv=None) -> int:
     }
     with tempfile.TemporaryDirectory(prefix="bench_eval_") as tmp:
         with (
-            bench_train._worktree(args.ref) if args.ref else _no_worktree() as ref_root
-        ):
+            bench_train._worktree(args.ref) if args.ref else contextlib.nullcontext()
+        ) as ref_root:
             trees = [("this", root)] + ([(args.ref, ref_root)] if args.ref else [])
             times: dict = {}
             logs: dict = {}
@@ -145,14 +146,6 @@ def main(argv=None) -> int:
     if args.out:
         pathlib.Path(args.out).write_text(text + "\n")
     return 0
-
-
-class _no_worktree:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False
 
 
 if __name__ == "__main__":
